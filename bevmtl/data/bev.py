@@ -1,0 +1,308 @@
+"""BEV rasterisation: points to per-cell channels, per-point labels to cell labels, and the
+per-point cell indices that take cell predictions back to the points.
+
+The same ``BEVEncoder`` serves training, evaluation and deployment, so that what a deployed model
+sees cannot drift from what it was trained on. Everything here is in the LiDAR frame of the scan
+being encoded (x forward, y left, z up, metres) on the grid of ``bevmtl.geometry.BEVGrid``.
+
+Channels (each normalised to [0, 1]; empty cells are 0):
+
+* ``max_height``: ``(z_max_cell - z_min) / (z_max - z_min)`` over the grid's z window.
+* ``max_intensity``: highest remission in the cell, clipped to [0, 1] (KITTI remission range).
+* ``log_density``: ``min(1, ln(n + 1) / ln(density_norm))`` with ``n`` the points in the cell;
+  ``density_norm = 64`` (one point per beam of a 64-beam sensor saturates), as in BirdNet.
+* ``mean_height``, ``mean_intensity``, ``min_height``, ``occupancy`` (1 where any point) are
+  available for ablations.
+
+Cell labels (``(H, W) uint8``): 0 static, 1 moving, 255 ignore = no labelled point in the cell
+(empty, or only unlabeled/outlier points). ``label_rule="any"`` marks a cell moving if any of its
+labelled points is moving; ``"majority"`` if more than half of them are.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+
+from bevmtl.data.labels import IGNORE, MOVING, STATIC, MotionLabelMap
+from bevmtl.data.motion import relative_transform
+from bevmtl.data.semantickitti import Window
+from bevmtl.geometry import BEVGrid
+
+__all__ = ["CHANNELS", "DEFAULT_CHANNELS", "BEVEncoder", "EncodedScan", "EncodedWindow"]
+
+DEFAULT_CHANNELS: tuple[str, ...] = ("max_height", "max_intensity", "log_density")
+CHANNELS: tuple[str, ...] = (
+    "max_height",
+    "max_intensity",
+    "log_density",
+    "mean_height",
+    "mean_intensity",
+    "min_height",
+    "occupancy",
+)
+LabelRule = Literal["any", "majority"]
+
+
+@dataclass(frozen=True)
+class EncodedScan:
+    """One scan on the grid.
+
+    Attributes:
+        bev: ``(C, H, W) float32`` channels in ``[0, 1]``.
+        sel: ``(M,) int64`` indices of the input points that fall inside the grid (ascending).
+        cell: ``(M,) int64`` flat cell index ``row * W + col`` of those points.
+        num_points: ``N``, the number of input points.
+    """
+
+    bev: npt.NDArray[np.float32]
+    sel: npt.NDArray[np.int64]
+    cell: npt.NDArray[np.int64]
+    num_points: int
+
+    @property
+    def cells(self) -> npt.NDArray[np.int64]:
+        """``(N,) int64`` flat cell index of every input point, ``-1`` outside the grid (for
+        back-projecting cell predictions to points)."""
+        out = np.full(self.num_points, -1, dtype=np.int64)
+        out[self.sel] = self.cell
+        return out
+
+    @property
+    def inside(self) -> npt.NDArray[np.bool_]:
+        """``(N,) bool``: which input points fall inside the grid."""
+        out = np.zeros(self.num_points, dtype=bool)
+        out[self.sel] = True
+        return out
+
+
+@dataclass(frozen=True)
+class EncodedWindow:
+    """A preprocessed window: what the data pipeline hands to collate.
+
+    Attributes:
+        bev: ``(T, C, H, W) float32``, frames ordered ``[t, t-1, ...]``, past frames
+            motion-compensated into frame t.
+        motion: ``(H, W) uint8`` cell labels of frame t (0/1/255), or ``None`` without labels.
+        cells: ``(N_t,) int64`` cell index of each point of frame t (``-1`` outside).
+        point_motion: ``(N_t,) uint8`` per-point motion class of frame t (0/1/255), or ``None``.
+        padded: ``(T,) bool`` which past frames repeat the earliest scan (sequence start).
+    """
+
+    bev: npt.NDArray[np.float32]
+    motion: npt.NDArray[np.uint8] | None
+    cells: npt.NDArray[np.int64]
+    point_motion: npt.NDArray[np.uint8] | None
+    padded: tuple[bool, ...]
+
+
+@dataclass(frozen=True)
+class BEVEncoder:
+    """Points -> BEV channels and labels on ``grid``.
+
+    Args:
+        grid: the BEV grid (LiDAR frame, metres).
+        channels: channel names, in order (see the module docstring).
+        label_rule: ``"any"`` or ``"majority"`` (see the module docstring).
+        density_norm: point count that saturates ``log_density``.
+    """
+
+    grid: BEVGrid = field(default_factory=BEVGrid)
+    channels: Sequence[str] = DEFAULT_CHANNELS
+    label_rule: LabelRule = "any"
+    density_norm: float = 64.0
+
+    def __post_init__(self) -> None:
+        chans = tuple(self.channels)
+        unknown = [c for c in chans if c not in CHANNELS]
+        if unknown or not chans:
+            raise ValueError(
+                f"BEVEncoder.channels: unknown {unknown or 'empty list'}; known {CHANNELS}"
+            )
+        if len(set(chans)) != len(chans):
+            raise ValueError(f"BEVEncoder.channels: duplicates in {chans}")
+        if self.label_rule not in ("any", "majority"):
+            raise ValueError(
+                f"BEVEncoder.label_rule must be 'any' or 'majority', got {self.label_rule!r}"
+            )
+        if not self.density_norm > 1:
+            raise ValueError(f"BEVEncoder.density_norm must be > 1, got {self.density_norm}")
+        object.__setattr__(self, "channels", chans)
+
+    @property
+    def num_channels(self) -> int:
+        return len(self.channels)
+
+    # ------------------------------------------------------------------ points -> cells
+
+    def cell_index(self, points: npt.NDArray[np.floating]) -> npt.NDArray[np.int64]:
+        """``(N,) int64`` flat cell index of each point ``(N, >=3)``, ``-1`` outside the grid."""
+        return self.grid.linear_index(points)
+
+    def encode(
+        self,
+        points: npt.NDArray[np.floating],
+        transform: npt.NDArray[np.float64] | None = None,
+        out: npt.NDArray[np.float32] | None = None,
+    ) -> EncodedScan:
+        """Rasterise one scan into ``(C, H, W)`` channels.
+
+        Args:
+            points: ``(N, 4)`` x, y, z [m], remission.
+            transform: optional ``(4, 4)`` rigid transform from the points' frame into the grid's
+                LiDAR frame, e.g. ``relative_transform(T_k, T_t)`` for a past scan: the same
+                result as ``encode(compensate(points, T_k, T_t))`` without materialising the
+                compensated points.
+            out: optional ``(C, H, W) float32`` buffer to write into (it is overwritten).
+        """
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] < 4:
+            raise ValueError(f"points must have shape (N, 4) (x, y, z, remission), got {pts.shape}")
+        sel, idx, z = self.grid.locate(pts, transform)
+        n_cells = self.grid.num_cells
+        z0, z1 = self.grid.z_range
+        shape = (self.num_channels, *self.grid.shape)
+        if out is None:
+            out = np.zeros(shape, dtype=np.float32)
+        elif out.shape != shape or out.dtype != np.float32:
+            raise ValueError(
+                f"out must be a float32 array of shape {shape}, got {out.dtype} {out.shape}"
+            )
+        else:
+            out.fill(0.0)
+        flat = out.reshape(self.num_channels, n_cells)
+        count: npt.NDArray[np.int64] | None = None
+        occupied: npt.NDArray[np.int64] | None = None
+
+        def counts() -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+            nonlocal count, occupied
+            if count is None or occupied is None:
+                count = np.bincount(idx, minlength=n_cells)
+                occupied = np.flatnonzero(count)
+            return count, occupied
+
+        f32 = np.float32
+        height = intensity = None
+        if any(c.endswith("height") for c in self.channels):
+            height = z.astype(f32)
+            height -= f32(z0)
+            height *= f32(1.0 / (z1 - z0))
+        if any(c.endswith("intensity") for c in self.channels):
+            intensity = np.clip(pts[sel, 3], 0.0, 1.0).astype(f32)
+
+        for k, name in enumerate(self.channels):
+            row = flat[k]
+            if name in ("max_height", "max_intensity"):
+                vals = height if name == "max_height" else intensity
+                assert vals is not None
+                np.maximum.at(row, idx, vals)  # values are >= 0, so the zero fill is neutral
+            elif name == "min_height":
+                assert height is not None
+                row[:] = np.inf
+                np.minimum.at(row, idx, height)
+                row[np.isinf(row)] = 0.0
+            elif name in ("mean_height", "mean_intensity"):
+                vals = height if name == "mean_height" else intensity
+                assert vals is not None
+                c, occ = counts()
+                sums = np.bincount(idx, weights=vals, minlength=n_cells)
+                row[occ] = sums[occ] / c[occ]
+            elif name == "log_density":
+                c, occ = counts()
+                row[occ] = np.minimum(1.0, np.log1p(c[occ]) / math.log(self.density_norm))
+            elif name == "occupancy":
+                _, occ = counts()
+                row[occ] = 1.0
+        return EncodedScan(out, sel, idx, len(pts))
+
+    # ------------------------------------------------------------------ labels -> cells
+
+    def encode_labels(
+        self, cells: npt.NDArray[np.int64], point_motion: npt.NDArray[np.uint8]
+    ) -> npt.NDArray[np.uint8]:
+        """Cell labels ``(H, W) uint8`` (0/1/255) from per-point motion classes.
+
+        Args:
+            cells: ``(N,)`` flat cell index per point (``-1`` outside), e.g. ``EncodedScan.cells``.
+            point_motion: ``(N,)`` per-point class 0 static / 1 moving / 255 ignore.
+        """
+        if cells.shape != point_motion.shape:
+            raise ValueError(
+                f"cells {cells.shape} and point labels {point_motion.shape} differ in length"
+            )
+        inside = np.flatnonzero(cells >= 0)
+        return self._cell_labels(cells[inside], point_motion[inside])
+
+    def _cell_labels(
+        self, cell: npt.NDArray[np.int64], motion: npt.NDArray[np.uint8]
+    ) -> npt.NDArray[np.uint8]:
+        """Cell labels from the cells ``(M,)`` and classes ``(M,)`` of in-grid points."""
+        n_cells = self.grid.num_cells
+        keep = motion != IGNORE
+        idx = cell[keep]
+        labelled = np.bincount(idx, minlength=n_cells)
+        moving = np.bincount(idx[motion[keep] == MOVING], minlength=n_cells)
+        is_moving = moving > 0 if self.label_rule == "any" else 2 * moving > labelled
+        out = np.full(n_cells, IGNORE, dtype=np.uint8)
+        out[labelled > 0] = STATIC
+        out[is_moving] = MOVING
+        return out.reshape(self.grid.shape)
+
+    # ------------------------------------------------------------------ windows
+
+    def encode_window(
+        self,
+        window: Window,
+        label_map: MotionLabelMap | None = None,
+        compensate: bool = True,
+        out: npt.NDArray[np.float32] | None = None,
+    ) -> EncodedWindow:
+        """Rasterise a window into frame t's grid (past scans compensated on the fly) + labels.
+
+        Args:
+            window: T scans ``[t, t-1, ...]`` with their LiDAR poses (``load_window``), or a
+                window already compensated (``compensate_window``, identity poses).
+            label_map: raw semantic id -> motion class; the official MOS mapping by default.
+            compensate: False rasterises every scan in its own frame (an ablation).
+            out: optional ``(T, C, H, W) float32`` buffer to fill (a streaming caller reuses one;
+                a fresh 5.5 MB array costs ~1,400 page faults, about a third of the time).
+
+        Padded past frames (sequence start) reuse the raster of the scan they repeat.
+        """
+        pose_t = window.poses[0]
+        shape = (window.num_frames, self.num_channels, *self.grid.shape)
+        if out is None:
+            bev = np.empty(shape, dtype=np.float32)
+        elif out.shape != shape or out.dtype != np.float32:
+            raise ValueError(
+                f"out must be a float32 array of shape {shape}, got {out.dtype} {out.shape}"
+            )
+        else:
+            bev = out
+        scans: dict[int, EncodedScan] = {}
+        first: dict[int, int] = {}
+        for k, frame in enumerate(window.frames):
+            key = id(frame)  # a padded frame is the same object as the scan it repeats
+            if key in scans:
+                bev[k] = bev[first[key]]
+                continue
+            rel = relative_transform(window.poses[k], pose_t) if compensate and k else None
+            if rel is not None and np.allclose(rel, np.eye(4), rtol=0.0, atol=1e-12):
+                rel = None
+            scans[key] = self.encode(frame.points, transform=rel, out=bev[k])
+            first[key] = k
+        current = scans[id(window.frames[0])]
+        motion = point_motion = None
+        sem = window.frames[0].semantic
+        if sem is not None:
+            point_motion = (label_map or _DEFAULT_MAP).motion(sem)
+            motion = self._cell_labels(current.cell, point_motion[current.sel])
+        return EncodedWindow(bev, motion, current.cells, point_motion, window.padded)
+
+
+_DEFAULT_MAP = MotionLabelMap.default()

@@ -1,0 +1,159 @@
+"""The one place where raw SemanticKITTI ids become motion classes, and back.
+
+Per-point motion classes (and BEV cell labels) use the house codes of DESIGN.md §2:
+``STATIC = 0``, ``MOVING = 1``, ``IGNORE = 255``. The default mapping is the official MOS one:
+raw 0 (unlabeled) and 1 (outlier) are ignored, 251..259 are moving, every other id is static.
+Predictions go back to the official tools as raw 9 (static) / 251 (moving).
+
+A learning-map YAML in the official semantic-kitti-api format (``learning_map``,
+``learning_map_inv``, ``learning_ignore``; e.g. ``semantic-kitti-mos.yaml``) replaces the default
+with ``MotionLabelMap.from_yaml(path)``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import yaml
+
+__all__ = [
+    "IGNORE",
+    "MOVING",
+    "RAW_MOVING",
+    "RAW_STATIC",
+    "SEMANTIC",
+    "STATIC",
+    "MotionLabelMap",
+]
+
+STATIC = 0
+MOVING = 1
+IGNORE = 255
+RAW_STATIC = 9
+RAW_MOVING = 251
+
+#: Official SemanticKITTI raw ids used by bevmtl (a subset of semantic-kitti.yaml).
+SEMANTIC: dict[str, int] = {
+    "unlabeled": 0,
+    "outlier": 1,
+    "car": 10,
+    "bicycle": 11,
+    "bus": 13,
+    "motorcycle": 15,
+    "truck": 18,
+    "other-vehicle": 20,
+    "person": 30,
+    "bicyclist": 31,
+    "motorcyclist": 32,
+    "road": 40,
+    "parking": 44,
+    "sidewalk": 48,
+    "other-ground": 49,
+    "building": 50,
+    "fence": 51,
+    "other-structure": 52,
+    "vegetation": 70,
+    "trunk": 71,
+    "terrain": 72,
+    "pole": 80,
+    "traffic-sign": 81,
+    "moving-car": 252,
+    "moving-bicyclist": 253,
+    "moving-person": 254,
+    "moving-motorcyclist": 255,
+    "moving-on-rails": 256,
+    "moving-bus": 257,
+    "moving-truck": 258,
+    "moving-other-vehicle": 259,
+}
+
+
+def _default_table() -> npt.NDArray[np.uint8]:
+    table = np.full(1 << 16, STATIC, dtype=np.uint8)
+    table[[0, 1]] = IGNORE
+    table[251:260] = MOVING
+    return table
+
+
+@dataclass(frozen=True)
+class MotionLabelMap:
+    """Raw 16-bit semantic id -> motion class lookup, and motion class -> raw id for writing.
+
+    Attributes:
+        table: ``(65536,) uint8`` motion class (0 static / 1 moving / 255 ignore) per raw id.
+        raw_static / raw_moving: raw ids written for predicted static / moving points.
+    """
+
+    table: npt.NDArray[np.uint8]
+    raw_static: int = RAW_STATIC
+    raw_moving: int = RAW_MOVING
+
+    @classmethod
+    def default(cls) -> MotionLabelMap:
+        return cls(_default_table())
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike[str]) -> MotionLabelMap:
+        """Read an official learning-map YAML (e.g. semantic-kitti-api ``semantic-kitti-mos.yaml``).
+
+        The moving class is the learning class whose ``learning_map_inv`` value is above 250 (as
+        ``evaluate_mos.py`` decides); ignored classes are those with ``learning_ignore: true``.
+        """
+        p = Path(path)
+        try:
+            doc = yaml.safe_load(p.read_text(encoding="utf-8"))
+        except (OSError, yaml.YAMLError) as err:
+            raise ValueError(f"{p}: cannot read learning map: {err}") from err
+        return cls.from_mapping(doc, source=str(p))
+
+    @classmethod
+    def from_mapping(cls, doc: Mapping[str, Any], source: str = "<mapping>") -> MotionLabelMap:
+        for key in ("learning_map", "learning_map_inv"):
+            if not isinstance(doc, Mapping) or not isinstance(doc.get(key), Mapping):
+                raise ValueError(f"{source}: learning map has no '{key}' mapping")
+        try:
+            lmap = {int(k): int(v) for k, v in doc["learning_map"].items()}
+            inv = {int(k): int(v) for k, v in doc["learning_map_inv"].items()}
+            ignore = {int(k) for k, v in (doc.get("learning_ignore") or {}).items() if v}
+        except (AttributeError, TypeError, ValueError) as err:
+            raise ValueError(f"{source}: learning map ids must be integers ({err})") from err
+        moving_cls = {c for c, raw in inv.items() if raw > 250}
+        if len(moving_cls) != 1:
+            raise ValueError(
+                f"{source}: learning_map_inv must have exactly one class with a raw id > 250 "
+                f"(the moving class), found {sorted(moving_cls)}"
+            )
+        static_cls = {c for c in inv if c not in moving_cls and c not in ignore}
+        if len(static_cls) != 1:
+            raise ValueError(
+                f"{source}: expected one static (non-moving, non-ignored) learning class, "
+                f"found {sorted(static_cls)}"
+            )
+        (mov,), (sta,) = moving_cls, static_cls
+        table = np.full(1 << 16, IGNORE, dtype=np.uint8)
+        for raw, cls_id in lmap.items():
+            if not 0 <= raw < (1 << 16):
+                raise ValueError(f"{source}: learning_map key {raw} is not a 16-bit semantic id")
+            if cls_id == mov:
+                table[raw] = MOVING
+            elif cls_id == sta:
+                table[raw] = STATIC
+        return cls(table, raw_static=inv[sta], raw_moving=inv[mov])
+
+    def motion(self, semantic: npt.ArrayLike) -> npt.NDArray[np.uint8]:
+        """``(N,) uint8`` motion class (0/1/255) of raw semantic ids ``(N,)`` (uint16 or wider)."""
+        sem = np.asarray(semantic)
+        return self.table[sem.astype(np.uint32) & 0xFFFF]
+
+    def to_raw(self, moving: npt.ArrayLike) -> npt.NDArray[np.uint32]:
+        """Raw label words ``(N,) uint32`` (instance 0) from per-point moving flags ``(N,)``."""
+        flags = np.asarray(moving).astype(bool)
+        return np.where(flags, np.uint32(self.raw_moving), np.uint32(self.raw_static)).astype(
+            np.uint32
+        )
