@@ -160,12 +160,6 @@ class BEVEncoder:
                 compensated points.
             out: optional ``(C, H, W) float32`` buffer to write into (it is overwritten).
         """
-        pts = np.asarray(points)
-        if pts.ndim != 2 or pts.shape[1] < 4:
-            raise ValueError(f"points must have shape (N, 4) (x, y, z, remission), got {pts.shape}")
-        sel, idx, z = self.grid.locate(pts, transform)
-        n_cells = self.grid.num_cells
-        z0, z1 = self.grid.z_range
         shape = (self.num_channels, *self.grid.shape)
         if out is None:
             out = np.zeros(shape, dtype=np.float32)
@@ -175,6 +169,21 @@ class BEVEncoder:
             )
         else:
             out.fill(0.0)
+        return self._rasterise(points, transform, out)
+
+    def _rasterise(
+        self,
+        points: npt.NDArray[np.floating],
+        transform: npt.NDArray[np.float64] | None,
+        out: npt.NDArray[np.float32],
+    ) -> EncodedScan:
+        """``encode`` into ``out (C, H, W)``, which must be all zeros."""
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] < 4:
+            raise ValueError(f"points must have shape (N, 4) (x, y, z, remission), got {pts.shape}")
+        sel, idx, z = self.grid.locate(pts, transform)
+        n_cells = self.grid.num_cells
+        z0, z1 = self.grid.z_range
         flat = out.reshape(self.num_channels, n_cells)
         count: npt.NDArray[np.int64] | None = None
         occupied: npt.NDArray[np.int64] | None = None
@@ -277,13 +286,14 @@ class BEVEncoder:
         pose_t = window.poses[0]
         shape = (window.num_frames, self.num_channels, *self.grid.shape)
         if out is None:
-            bev = np.empty(shape, dtype=np.float32)
+            bev = np.zeros(shape, dtype=np.float32)
         elif out.shape != shape or out.dtype != np.float32:
             raise ValueError(
                 f"out must be a float32 array of shape {shape}, got {out.dtype} {out.shape}"
             )
         else:
             bev = out
+            bev.fill(0.0)
         scans: dict[int, EncodedScan] = {}
         first: dict[int, int] = {}
         for k, frame in enumerate(window.frames):
@@ -294,7 +304,7 @@ class BEVEncoder:
             rel = relative_transform(window.poses[k], pose_t) if compensate and k else None
             if rel is not None and np.allclose(rel, np.eye(4), rtol=0.0, atol=1e-12):
                 rel = None
-            scans[key] = self.encode(frame.points, transform=rel, out=bev[k])
+            scans[key] = self._rasterise(frame.points, rel, bev[k])
             first[key] = k
         current = scans[id(window.frames[0])]
         motion = point_motion = None

@@ -149,7 +149,9 @@ class MotionLabelMap:
     def motion(self, semantic: npt.ArrayLike) -> npt.NDArray[np.uint8]:
         """``(N,) uint8`` motion class (0/1/255) of raw semantic ids ``(N,)`` (uint16 or wider)."""
         sem = np.asarray(semantic)
-        return self.table[sem.astype(np.uint32) & 0xFFFF]
+        if sem.dtype != np.uint16:  # uint16 ids index the table directly; wider ones are masked
+            sem = (sem.astype(np.uint32) & 0xFFFF).astype(np.uint16)
+        return self.table[sem]
 
     def to_raw(self, moving: npt.ArrayLike) -> npt.NDArray[np.uint32]:
         """Raw label words ``(N,) uint32`` (instance 0) from per-point moving flags ``(N,)``."""

@@ -135,7 +135,7 @@ def _read_matrix_lines(path: Path) -> list[tuple[int, str, list[float]]]:
         line = line.strip()
         if not line:
             continue
-        key, _, rest = line.rpartition(":") if ":" in line else ("", "", line)
+        key, _, rest = line.partition(":") if ":" in line else ("", "", line)
         try:
             values = [float(v) for v in rest.split()]
         except ValueError as err:
@@ -245,8 +245,14 @@ def write_predictions(
 
     The file scores with semantic-kitti-api's ``evaluate_mos.py`` (it reads ``label & 0xFFFF``).
     """
+    flags = np.asarray(moving)
+    if flags.dtype != np.bool_ and flags.size and not np.isin(flags, (0, 1)).all():
+        raise ValueError(
+            f"{path}: moving flags must be boolean or 0/1, got values {np.unique(flags)[:5]} "
+            f"(convert motion classes with `classes == MOVING` first)"
+        )
     lm = label_map or MotionLabelMap.default()
-    raw = lm.to_raw(moving)
+    raw = lm.to_raw(flags)
     with atomic_path(path) as tmp:
         raw.tofile(tmp)
 
@@ -446,7 +452,12 @@ def window_positions(t: int, num_frames: int) -> tuple[list[int], list[bool]]:
 
 
 def load_window(seq: SemanticKITTISequence, t: int, num_frames: int, labels: bool = True) -> Window:
-    """The window of ``num_frames`` scans ending at position ``t`` of ``seq``."""
+    """The window of ``num_frames`` scans ending at position ``t`` of ``seq``.
+
+    Windows are built by position: where the file numbering has gaps (a cropped sequence), the
+    previous scan is the previous file present. Poses are looked up by file number, so the
+    compensation stays right; only the time step between the frames grows.
+    """
     if num_frames < 1:
         raise ValueError(f"num_frames must be >= 1, got {num_frames}")
     if len(seq) < num_frames:
@@ -471,6 +482,19 @@ def load_window(seq: SemanticKITTISequence, t: int, num_frames: int, labels: boo
     )
 
 
+def _sequence_names(split: str, names: Iterable[str | int] | str) -> tuple[str, ...]:
+    """Sequence folder names of a split; numeric ones zero-padded to two digits."""
+    if isinstance(names, (str, int)):
+        names = [names]  # a single sequence, not a string to iterate character by character
+    out = []
+    for n in names:
+        text = str(n).strip()
+        out.append(f"{int(text):02d}" if text.isdigit() else text)
+    if not out:
+        raise ValueError(f"split {split!r} lists no sequences")
+    return tuple(out)
+
+
 class SemanticKITTIIndex:
     """Every window of a split of a SemanticKITTI root (``root/sequences/NN``).
 
@@ -480,6 +504,9 @@ class SemanticKITTIIndex:
         num_frames: window length T (current + T-1 past scans).
         splits: split -> sequence names; defaults to the official ``SPLITS``. Sequences of the
             split that are missing under ``root`` are skipped with a warning; none is an error.
+            Numeric names are zero-padded (``8`` -> ``"08"``).
+        require_labels: whether every sequence must have labels; default: all splits but
+            ``"test"``.
         poses_file / calib_file: passed to each ``SemanticKITTISequence``.
 
     ``index[k]`` is the k-th window (``Window``); ``index.items[k]`` its ``(sequence, position)``.
@@ -493,10 +520,10 @@ class SemanticKITTIIndex:
         splits: Mapping[str, Iterable[str]] | None = None,
         poses_file: str = "poses.txt",
         calib_file: str = "calib.txt",
-        require_labels: bool = True,
+        require_labels: bool | None = None,
     ) -> None:
         self.root = Path(root)
-        table = {k: tuple(f"{int(s):02d}" for s in v) for k, v in (splits or SPLITS).items()}
+        table = {k: _sequence_names(k, v) for k, v in (splits or SPLITS).items()}
         if split not in table:
             raise ValueError(f"unknown split {split!r}; known: {sorted(table)}")
         if num_frames < 1:
@@ -514,7 +541,9 @@ class SemanticKITTIIndex:
                 missing.append(name)
                 continue
             seq = SemanticKITTISequence(path, poses_file=poses_file, calib_file=calib_file)
-            if require_labels and not seq.has_labels:
+            if (
+                split != "test" if require_labels is None else require_labels
+            ) and not seq.has_labels:
                 raise DataError(f"{path}: split '{split}' needs labels but there is no 'labels'")
             if len(seq) < num_frames:
                 raise DataError(
