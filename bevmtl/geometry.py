@@ -26,9 +26,36 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["BEVGrid", "GridError"]
+__all__ = ["BEVGrid", "GridError", "rigid_transform_rows"]
 
 _TOL = 1e-6
+
+
+def rigid_transform_rows(
+    xyz: npt.NDArray[np.floating], transform: npt.ArrayLike
+) -> npt.NDArray[np.floating]:
+    """Apply a rigid ``(4, 4)`` transform to coordinates stored as rows ``(3, N)`` (metres).
+
+    Written as 9 multiply-adds on contiguous rows rather than a BLAS product: a 3x3 @ 3xN
+    product is too small for multi-threaded BLAS, which then costs several times more than it
+    saves (and fights data-loader workers for cores). Returns a new ``(3, N)`` array of
+    ``xyz``'s dtype; the transform is rounded to that dtype after being composed in float64.
+    """
+    tf = np.asarray(transform, dtype=np.float64)
+    if tf.shape != (4, 4):
+        raise ValueError(f"transform must be (4, 4), got {tf.shape}")
+    m = tf.astype(xyz.dtype)
+    out = np.empty_like(xyz)
+    tmp = np.empty_like(xyz[0])
+    for i in range(3):
+        row = out[i]
+        np.multiply(xyz[0], m[i, 0], out=row)
+        np.multiply(xyz[1], m[i, 1], out=tmp)
+        row += tmp
+        np.multiply(xyz[2], m[i, 2], out=tmp)
+        row += tmp
+        row += m[i, 3]
+    return out
 
 
 class GridError(ValueError):
@@ -134,14 +161,9 @@ class BEVGrid:
         # slower. A transform is folded into that copy (one 3x3 @ 3xN product). Scans stay
         # float32 (half the memory traffic); multiplying by 1/res equals dividing up to rounding
         # exactly at cell boundaries.
-        if transform is None:
-            xyz = np.array(pts[:, :3].T, dtype=dtype, order="C")
-        else:
-            tf = np.asarray(transform, dtype=np.float64)
-            if tf.shape != (4, 4):
-                raise ValueError(f"transform must be (4, 4), got {tf.shape}")
-            xyz = tf[:3, :3].astype(dtype) @ pts[:, :3].T.astype(dtype, copy=False)
-            xyz += tf[:3, 3].astype(dtype)[:, None]
+        xyz = np.array(pts[:, :3].T, dtype=dtype, order="C")
+        if transform is not None:
+            xyz = rigid_transform_rows(xyz, transform)
         inv = f(1.0 / self.resolution)
         rx, ry, z = xyz[0], xyz[1], xyz[2]
         rx -= f(self.x_range[0])

@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bevmtl.data.semantickitti import Frame, Window
+from bevmtl.geometry import rigid_transform_rows
 
 __all__ = ["compensate", "compensate_window", "relative_transform"]
 
@@ -61,14 +62,9 @@ def _apply(pts: npt.NDArray[np.floating], rel: npt.NDArray[np.float64]) -> npt.N
     """``(N, C) float32`` copy of ``pts`` with x, y, z mapped by the rigid ``rel (4, 4)``."""
     # The poses were composed in float64 (world coordinates reach kilometres); the relative
     # transform is small (metres), so applying it in float32 costs < 1e-5 m and halves the time.
-    # One (N, C) @ (C, C) product rotates x, y, z and carries the extra columns through; the
-    # translation is added per column (broadcasting a 3-vector over rows is 5x slower).
-    pts32 = np.ascontiguousarray(pts, dtype=np.float32)
-    lin = np.eye(pts32.shape[1], dtype=np.float32)
-    lin[:3, :3] = rel[:3, :3].T
-    out = pts32 @ lin
-    for axis in range(3):
-        out[:, axis] += np.float32(rel[axis, 3])
+    out = np.array(pts, dtype=np.float32, copy=True)
+    rows = np.array(out[:, :3].T, order="C")  # contiguous rows: elementwise work is ~10x faster
+    out[:, :3] = rigid_transform_rows(rows, rel).T
     return out
 
 

@@ -1,0 +1,162 @@
+"""``bevmtl-bench``: preprocessing and generator throughput on one CPU core.
+
+    bevmtl-bench                      # synthetic window (generated in a temp folder)
+    bevmtl-bench --sequence DIR       # a SemanticKITTI sequence folder (labels optional)
+
+Prints, per stage, the median and 90th percentile over ``--repeat`` runs of one window of T scans:
+reading the files, explicit compensation of the past scans (``compensate_window``), rasterising
+one scan, the labels of frame t, and the whole window as the data pipeline runs it
+(``BEVEncoder.encode_window``: compensation folded into rasterisation + labels). Then the
+synthetic generator's scans per second. The process pins itself to one core and BLAS/OpenMP to
+one thread, so the figures are single-core ones.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One thread for BLAS/OpenMP; must be set before numpy is imported.
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import statistics  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from bevmtl.data.bev import BEVEncoder  # noqa: E402
+from bevmtl.data.labels import MotionLabelMap  # noqa: E402
+from bevmtl.data.motion import compensate_window  # noqa: E402
+from bevmtl.data.semantickitti import SemanticKITTISequence, load_window  # noqa: E402
+
+
+def _pin_one_core() -> str:
+    if hasattr(os, "sched_setaffinity"):
+        cpu = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
+        return f"pinned to CPU {cpu}"
+    return "not pinned (no sched_setaffinity on this platform)"
+
+
+def _time(fn: Callable[[], object], repeat: int, warmup: int = 2) -> tuple[float, float]:
+    """Median and 90th percentile wall time of ``fn`` in milliseconds."""
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        samples.append((time.perf_counter() - t0) * 1e3)
+    samples.sort()
+    return statistics.median(samples), samples[min(len(samples) - 1, int(0.9 * len(samples)))]
+
+
+def _row(name: str, stats: tuple[float, float], note: str = "") -> None:
+    print(f"  {name:<44s} {stats[0]:8.2f} ms   p90 {stats[1]:8.2f} ms   {note}")
+
+
+def bench_preprocessing(seq: SemanticKITTISequence, t: int, num_frames: int, repeat: int) -> None:
+    """Print per-stage timings for the window of ``num_frames`` scans ending at position ``t``."""
+    enc = BEVEncoder()
+    window = load_window(seq, t, num_frames)
+    sizes = [len(f.points) for f in window.frames]
+    labelled = window.frames[0].semantic is not None
+    print(f"window: {seq.path} t={t} T={num_frames} points={sizes} labels={labelled}")
+    _row("read files (T scans + labels)", _time(lambda: load_window(seq, t, num_frames), repeat))
+    _row(
+        "compensate_window (explicit, T-1 scans)", _time(lambda: compensate_window(window), repeat)
+    )
+    frame = window.frames[0]
+    _row("rasterise one scan (3 channels)", _time(lambda: enc.encode(frame.points), repeat))
+    if labelled:
+        assert frame.semantic is not None
+        cells = enc.encode(frame.points).cells
+        sem = frame.semantic
+        label_map = MotionLabelMap.default()
+
+        def labels() -> None:
+            enc.encode_labels(cells, label_map.motion(sem))
+
+        _row("labels of frame t (map + cells)", _time(labels, repeat))
+    total = _time(lambda: enc.encode_window(window), repeat)
+    _row("WINDOW: compensate + rasterise + labels", total, "<- target <= 10 ms")
+    # A data loader keeps its outputs (batches, prefetch): each window then lands in memory
+    # the process has not touched before, and the first writes page-fault.
+    kept: list[object] = []
+
+    def keep() -> None:
+        kept.append(enc.encode_window(window))
+        if len(kept) > 32:
+            kept.pop(0)
+
+    _row("WINDOW, outputs kept alive (fresh memory)", _time(keep, repeat))
+    out = np.zeros((num_frames, enc.num_channels, *enc.grid.shape), dtype=np.float32)
+    _row(
+        "WINDOW into a reused buffer (out=)",
+        _time(lambda: enc.encode_window(window, out=out), repeat),
+    )
+
+
+def bench_generator(frames: int, repeat: int) -> None:
+    """Print the synthetic generator's throughput (scans/s, writing files included)."""
+    from bevmtl.data.synth import SynthConfig, generate_sequence
+
+    cfg = SynthConfig(num_frames=frames)
+    rates = []
+    for k in range(repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            generate_sequence(Path(tmp) / "00", cfg, seed=k)
+            rates.append(frames / (time.perf_counter() - t0))
+            n = len(np.fromfile(Path(tmp) / "00" / "velodyne" / "000000.bin", np.float32)) // 4
+    print(
+        f"  generator: {statistics.median(rates):.2f} scans/s (median of {repeat} sequences of "
+        f"{frames} scans, {n} points in scan 0)   <- target >= 2 scans/s"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bevmtl-bench", description=__doc__.split("\n\n")[0])
+    ap.add_argument(
+        "--sequence", type=Path, help="SemanticKITTI sequence folder (default: synthetic)"
+    )
+    ap.add_argument("--poses-file", default="poses.txt")
+    ap.add_argument("--frame", type=int, default=None, help="window end position (default: T-1)")
+    ap.add_argument("--num-frames", type=int, default=3, help="window length T")
+    ap.add_argument("--repeat", type=int, default=30)
+    ap.add_argument("--generator-frames", type=int, default=5)
+    ap.add_argument("--generator-repeat", type=int, default=2)
+    ap.add_argument("--skip-generator", action="store_true")
+    args = ap.parse_args(argv)
+    print(f"bevmtl-bench: {_pin_one_core()}, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}")
+    t = args.num_frames - 1 if args.frame is None else args.frame
+    print("preprocessing:")
+    if args.sequence is not None:
+        bench_preprocessing(
+            SemanticKITTISequence(args.sequence, poses_file=args.poses_file),
+            t,
+            args.num_frames,
+            args.repeat,
+        )
+    else:
+        from bevmtl.data.synth import SynthConfig, generate_sequence
+
+        with tempfile.TemporaryDirectory() as tmp:
+            generate_sequence(
+                Path(tmp) / "00", SynthConfig(num_frames=max(t + 1, args.num_frames)), seed=0
+            )
+            bench_preprocessing(
+                SemanticKITTISequence(Path(tmp) / "00"), t, args.num_frames, args.repeat
+            )
+    if not args.skip_generator:
+        print("synthetic generator:")
+        bench_generator(args.generator_frames, args.generator_repeat)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

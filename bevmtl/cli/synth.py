@@ -1,0 +1,121 @@
+"""``bevmtl-synth``: write the synthetic SemanticKITTI-layout dataset.
+
+Example::
+
+    bevmtl-synth data/synth --sequences 4 --frames 200 --seed 7
+    bevmtl-synth /tmp/tiny --frames 5 --set num_azimuth=512 --set quiet_length=2
+
+Writes ``ROOT/sequences/NN/{velodyne,labels,boxes}/``, ``poses.txt``, ``calib.txt`` per sequence
+and ``ROOT/synth_config.json`` (see ``bevmtl.data.synth``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from typing import Any
+
+from bevmtl.data.synth import SynthConfig, SynthSequenceInfo, generate_dataset
+
+__all__ = ["build_parser", "main"]
+
+# flag -> SynthConfig field, for the settings changed most often
+_SHORTCUTS = {
+    "sequences": "num_sequences",
+    "frames": "num_frames",
+    "azimuth": "num_azimuth",
+    "seed": "seed",
+    "quiet_stretches": "quiet_stretches",
+    "quiet_length": "quiet_length",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``bevmtl-synth``."""
+    p = argparse.ArgumentParser(
+        prog="bevmtl-synth",
+        description="Generate synthetic LiDAR sequences in the SemanticKITTI layout.",
+    )
+    p.add_argument("root", help="dataset root; sequences go to ROOT/sequences/NN")
+    p.add_argument("--sequences", type=int, help="number of sequences (num_sequences)")
+    p.add_argument("--frames", type=int, help="scans per sequence (num_frames)")
+    p.add_argument("--azimuth", type=int, help="azimuth steps per scan (num_azimuth)")
+    p.add_argument("--seed", type=int, help="base seed (seed)")
+    p.add_argument("--quiet-stretches", type=int, help="windows without motion per sequence")
+    p.add_argument("--quiet-length", type=int, help="frames per quiet window")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="any SynthConfig field, e.g. --set max_range=80 (repeatable)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace existing sequences")
+    p.add_argument("--no-progress", action="store_true", help="print nothing per sequence")
+    return p
+
+
+def _convert(name: str, text: str) -> Any:
+    fields = {f.name: f for f in dataclasses.fields(SynthConfig)}
+    if name not in fields:
+        raise ValueError(f"unknown SynthConfig field {name!r}; known: {', '.join(fields)}")
+    default = fields[name].default
+    try:
+        if isinstance(default, int):
+            return int(text)
+        if isinstance(default, float):
+            return float(text)
+    except ValueError as err:
+        raise ValueError(f"SynthConfig.{name}: cannot convert {text!r} ({err})") from err
+    return text
+
+
+def config_from_args(args: argparse.Namespace) -> SynthConfig:
+    """``SynthConfig`` from parsed arguments; raises ``ValueError`` for a bad field or value."""
+    values: dict[str, Any] = {}
+    for item in args.set:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
+        values[name.strip()] = _convert(name.strip(), text.strip())
+    for flag, name in _SHORTCUTS.items():
+        value = getattr(args, flag)
+        if value is not None:
+            values[name] = value
+    return SynthConfig(**values)
+
+
+def _report(info: SynthSequenceInfo) -> None:
+    n = info.num_frames
+    print(
+        f"{info.path}: {n} scans, {info.num_points.mean():,.0f} points/scan, "
+        f"{info.num_moving_points.mean():,.0f} moving, {info.num_objects} objects, "
+        f"{info.seconds:.1f} s ({1000 * info.seconds / n:.0f} ms/scan)",
+        flush=True,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``bevmtl-synth``; returns the exit status (argument errors exit with status 2)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+    except ValueError as err:
+        parser.error(str(err))
+    try:
+        infos = generate_dataset(
+            args.root, cfg, overwrite=args.overwrite, progress=None if args.no_progress else _report
+        )
+    except FileExistsError as err:
+        print(f"bevmtl-synth: error: {err}", file=sys.stderr)
+        return 1
+    if not args.no_progress:
+        n = len(infos)
+        print(f"wrote {n} sequence{'s' if n != 1 else ''} to {args.root}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

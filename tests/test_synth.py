@@ -1,0 +1,525 @@
+"""The synthetic sequence generator: format, determinism, geometry, labels, motion, CLI."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bevmtl.cli.synth import main as synth_main
+from bevmtl.data import synth
+from bevmtl.data.semantickitti import KITTI_TR_SEQ00, SemanticKITTISequence, read_calib, read_poses
+from bevmtl.data.synth import (
+    Boxes,
+    SynthConfig,
+    SynthSequenceInfo,
+    beam_elevations,
+    generate_dataset,
+    generate_sequence,
+    read_boxes,
+    write_boxes,
+)
+
+MOVING_IDS = {252, 253, 254}
+THING_IDS = {10, 30, 31, 252, 253, 254}
+SMALL = {"num_azimuth": 1024, "num_frames": 24, "quiet_stretches": 1, "quiet_length": 6}
+
+
+@pytest.fixture(scope="module")
+def small(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> tuple[SynthSequenceInfo, SemanticKITTISequence]:
+    """One 24-frame sequence at 64 x 1024 rays with a quiet window, read back."""
+    out = tmp_path_factory.mktemp("synth") / "sequences" / "00"
+    info = generate_sequence(out, SynthConfig(**SMALL), seed=3)
+    return info, SemanticKITTISequence(out)
+
+
+def _boxes(seq: SemanticKITTISequence, i: int) -> Boxes:
+    return read_boxes(seq.path / "boxes" / f"{i:06d}.txt")
+
+
+def _in_box(points: np.ndarray, box: np.ndarray, tol: float) -> np.ndarray:
+    """``(N,)`` whether LiDAR points lie in a box ``[x, y, z, l, w, h, yaw]`` grown by ``tol``."""
+    x, y, z, length, width, height, yaw = box
+    d = points[:, :3].astype(np.float64) - [x, y, z]
+    c, s = math.cos(yaw), math.sin(yaw)
+    lx, ly = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+    return (
+        (np.abs(lx) <= length / 2 + tol)
+        & (np.abs(ly) <= width / 2 + tol)
+        & (np.abs(d[:, 2]) <= height / 2 + tol)
+    )
+
+
+# ----------------------------------------------------------------------------- config
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("num_frames", 0),
+        ("num_moving_cars", -1),
+        ("num_sequences", 0),
+        ("num_azimuth", 4),
+        ("dropout", 1.5),
+        ("range_noise", -0.1),
+        ("walking_fraction", 2.0),
+        ("beam_layout", "vlp16"),
+        ("num_frames", 2.5),
+        ("max_range", 1.0),
+        ("fov_down_deg", 5.0),
+    ],
+)
+def test_bad_config_values_name_the_field(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=field):
+        SynthConfig(**{field: value})
+
+
+def test_default_config_is_valid_and_plain() -> None:
+    cfg = SynthConfig()
+    d = cfg.to_dict()
+    assert all(isinstance(v, int | float | str) for v in d.values())
+    assert SynthConfig(**d) == cfg
+
+
+def test_beam_layout_like_hdl64e() -> None:
+    el = np.degrees(beam_elevations(64, 2.0, -24.9, "hdl64e"))
+    assert el.shape == (64,)
+    assert el[0] == pytest.approx(2.0) and el[-1] == pytest.approx(-24.9)
+    assert np.all(np.diff(el) < 0)
+    steps = -np.diff(el)
+    np.testing.assert_allclose(steps[:31], 1 / 3, atol=2e-3)  # upper block
+    assert steps[31] == pytest.approx(0.5, abs=3e-3)  # gap between the blocks
+    np.testing.assert_allclose(steps[32:], 0.518, atol=3e-3)  # lower block
+    uni = np.degrees(beam_elevations(64, 2.0, -24.9, "uniform"))
+    np.testing.assert_allclose(np.diff(uni), -26.9 / 63)
+
+
+# ----------------------------------------------------------------------------- boxes files
+
+
+def test_boxes_round_trip(tmp_path: Path) -> None:
+    b = Boxes(
+        names=np.array(["car", "pedestrian"]),
+        boxes=np.array(
+            [[1.5, -2.0, -0.9, 4.2, 1.8, 1.5, 0.3], [10.0, 3.0, -0.8, 0.4, 0.4, 1.7, -3.0]]
+        ),
+        instance=np.array([3, 17]),
+        moving=np.array([True, False]),
+        num_points=np.array([120, 0]),
+    )
+    path = tmp_path / "000000.txt"
+    write_boxes(path, b)
+    assert path.read_text().startswith("# class_name x y z l w h yaw")
+    r = read_boxes(path)
+    assert list(r.names) == ["car", "pedestrian"]
+    np.testing.assert_allclose(r.boxes, b.boxes, atol=1e-6)
+    assert list(r.instance) == [3, 17] and list(r.moving) == [True, False]
+    assert list(r.num_points) == [120, 0]
+    write_boxes(
+        path, Boxes(r.names[:0], r.boxes[:0], r.instance[:0], r.moving[:0], r.num_points[:0])
+    )
+    assert len(read_boxes(path)) == 0  # header only
+
+
+@pytest.mark.parametrize(
+    "line",
+    [
+        "car 1 2 3 4 5 6 7 8 1",  # 10 columns
+        "car 1 2 3 4 5 6 x 8 1 10",  # not a number
+        "car 1 2 3 4 0 6 0.1 8 1 10",  # zero width
+        "car 1 2 3 4 5 6 0.1 8 2 10",  # moving not 0/1
+        "car 1 2 nan 4 5 6 0.1 8 1 10",
+    ],
+)
+def test_malformed_boxes_name_file_and_line(tmp_path: Path, line: str) -> None:
+    path = tmp_path / "bad.txt"
+    path.write_text(f"# header\ncar 1 2 3 4 5 6 0.1 8 1 10\n{line}\n")
+    with pytest.raises(ValueError, match=r"bad\.txt:3"):
+        read_boxes(path)
+
+
+# ----------------------------------------------------------------------------- files, determinism
+
+
+def _files(folder: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
+
+
+def test_same_seed_same_bytes_other_seed_differs(tmp_path: Path) -> None:
+    cfg = SynthConfig(num_frames=3, num_azimuth=256)
+    a = _files_of(generate_sequence(tmp_path / "a", cfg, seed=5).path)
+    b = _files_of(generate_sequence(tmp_path / "b", cfg, seed=5).path)
+    c = _files_of(generate_sequence(tmp_path / "c", cfg, seed=6).path)
+    assert a.keys() == b.keys() and a == b
+    assert a.keys() == c.keys()
+    assert a["velodyne/000000.bin"] != c["velodyne/000000.bin"]
+
+
+def _files_of(path: Path) -> dict[str, bytes]:
+    files = _files(path)
+    assert {
+        "poses.txt",
+        "calib.txt",
+        "velodyne/000002.bin",
+        "labels/000002.label",
+        "boxes/000002.txt",
+    } <= files.keys()
+    return files
+
+
+def test_read_back_through_semantickitti(
+    small: tuple[SynthSequenceInfo, SemanticKITTISequence],
+) -> None:
+    info, seq = small
+    assert len(seq) == info.num_frames == SMALL["num_frames"]
+    for i in (0, 7, len(seq) - 1):
+        pts = seq.scan(i)
+        sem, inst = seq.labels(i)
+        assert pts.dtype == np.float32 and pts.shape == (info.num_points[i], 4)
+        assert sem.shape == inst.shape == (len(pts),)
+        assert np.isfinite(pts).all()
+        assert pts[:, 3].min() >= 0.0 and pts[:, 3].max() <= 1.0
+        r = np.linalg.norm(pts[:, :3], axis=1)
+        assert r.max() <= SynthConfig().max_range + 0.2
+    np.testing.assert_allclose(seq.poses, info.poses, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(info.poses[0], np.eye(4), atol=1e-12)
+    cam = read_poses(seq.path / "poses.txt")
+    np.testing.assert_allclose(cam[0], np.eye(4), atol=1e-12)
+    calib = read_calib(seq.path / "calib.txt")
+    assert sorted(calib) == ["P0", "P1", "P2", "P3", "Tr"]
+    np.testing.assert_allclose(calib["Tr"], KITTI_TR_SEQ00[:3], atol=1e-15)
+    assert calib["P0"][0, 0] == pytest.approx(718.856)
+
+
+def test_default_config_points_per_scan(tmp_path: Path) -> None:
+    info = generate_sequence(tmp_path / "00", SynthConfig(num_frames=1), seed=0)
+    assert 100_000 <= info.num_points[0] <= 125_000
+
+
+def test_dataset_layout_and_atomic_sequences(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cfg = SynthConfig(num_sequences=2, num_frames=2, num_azimuth=256)
+    infos = generate_dataset(tmp_path, cfg)
+    assert [i.path.name for i in infos] == ["00", "01"]
+    assert sorted(p.name for p in (tmp_path / "sequences").iterdir()) == ["00", "01"]
+    assert (tmp_path / "synth_config.json").is_file()
+    assert infos[0].seed != infos[1].seed
+    with pytest.raises(FileExistsError):
+        generate_dataset(tmp_path, cfg)
+    generate_dataset(tmp_path, cfg, overwrite=True)
+
+    calls = {"n": 0}
+
+    def failing_write(path: Path, boxes: Boxes) -> None:
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("disk full")
+        write_boxes(path, boxes)
+
+    monkeypatch.setattr(synth, "write_boxes", failing_write)
+    with pytest.raises(RuntimeError, match="disk full"):
+        generate_sequence(tmp_path / "half" / "00", cfg, seed=1)
+    assert list((tmp_path / "half").iterdir()) == []  # nothing half-written remains
+
+
+def test_cli_writes_tiny_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = tmp_path / "ds"
+    argv = [
+        str(root),
+        "--sequences",
+        "2",
+        "--frames",
+        "2",
+        "--azimuth",
+        "256",
+        "--set",
+        "num_moving_cars=3",
+    ]
+    assert synth_main(argv) == 0
+    assert "wrote 2 sequences" in capsys.readouterr().out
+    for name in ("00", "01"):
+        seq = SemanticKITTISequence(root / "sequences" / name)
+        assert len(seq) == 2 and len(seq.scan(1)) > 0
+    assert synth_main(argv) == 1  # exists, no --overwrite
+    assert synth_main([*argv, "--overwrite", "--no-progress"]) == 0
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--frames", "0"], "num_frames"),
+        (["--set", "bogus=1"], "bogus"),
+        (["--set", "dropout=x"], "dropout"),
+    ],
+)
+def test_cli_bad_values(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], needle: str
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        synth_main([str(tmp_path / "ds"), *args])
+    assert exc.value.code == 2
+    assert needle in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()
+
+
+# ----------------------------------------------------------------------------- labels and boxes
+
+
+def test_instances_lie_in_their_boxes(
+    small: tuple[SynthSequenceInfo, SemanticKITTISequence],
+) -> None:
+    _, seq = small
+    checked = 0
+    for i in (0, 5, 12, 23):
+        pts = seq.scan(i)
+        sem, inst = seq.labels(i)
+        boxes = _boxes(seq, i)
+        assert set(np.unique(sem[inst > 0]).tolist()) <= THING_IDS
+        assert not set(np.unique(sem[inst == 0]).tolist()) & THING_IDS
+        listed = dict(zip(boxes.instance.tolist(), range(len(boxes)), strict=True))
+        for k in np.unique(inst[inst > 0]):
+            j = listed[int(k)]  # every seen instance has a box
+            mine = inst == k
+            assert boxes.num_points[j] == mine.sum()
+            assert _in_box(pts[mine], boxes.boxes[j], tol=0.1).all()
+            expected = {"car": (10, 252), "pedestrian": (30, 254), "cyclist": (31, 253)}[
+                boxes.names[j]
+            ]
+            assert set(np.unique(sem[mine]).tolist()) == {expected[int(boxes.moving[j])]}
+            checked += 1
+        unseen = boxes.num_points == 0
+        assert not np.isin(boxes.instance[unseen], inst).any()
+    assert checked > 20
+
+
+def _world_centres(seq: SemanticKITTISequence, i: int) -> dict[int, np.ndarray]:
+    b = _boxes(seq, i)
+    homo = np.c_[b.boxes[:, :3], np.ones(len(b))]
+    world = (seq.poses[i] @ homo.T).T[:, :3]
+    return dict(zip(b.instance.tolist(), world, strict=True))
+
+
+def test_moving_labels_exactly_on_objects_that_move(
+    small: tuple[SynthSequenceInfo, SemanticKITTISequence],
+) -> None:
+    _, seq = small
+    seen_moving = seen_static = 0
+    for i in range(len(seq)):
+        j = i - 1 if i > 0 else 1  # frame 0 compares with frame 1
+        now, other = _world_centres(seq, i), _world_centres(seq, j)
+        b = _boxes(seq, i)
+        sem, inst = seq.labels(i)
+        for k, inst_id in enumerate(b.instance.tolist()):
+            if inst_id not in other:
+                continue
+            moved = bool(np.linalg.norm(now[inst_id] - other[inst_id]) > 1e-3)
+            assert bool(b.moving[k]) == moved, (i, inst_id)
+            if moved:  # objects move by speed x 0.1 s, at least 3 cm
+                assert np.linalg.norm(now[inst_id] - other[inst_id]) >= 0.025
+            labels = sem[inst == inst_id]
+            if len(labels):
+                assert np.isin(labels, list(MOVING_IDS)).all() == moved
+                assert np.isin(labels, list(MOVING_IDS)).any() == moved
+                seen_moving += moved
+                seen_static += not moved
+        assert not np.isin(sem[inst == 0], list(MOVING_IDS)).any()
+    assert seen_moving > 20 and seen_static > 20
+
+
+def test_quiet_stretch_has_no_moving_points(
+    small: tuple[SynthSequenceInfo, SemanticKITTISequence],
+) -> None:
+    info, seq = small
+    assert len(info.quiet_windows) == 1
+    first, last = info.quiet_windows[0]
+    assert last - first + 1 == SMALL["quiet_length"]
+    for i in range(len(seq)):
+        sem, _ = seq.labels(i)
+        moving = int(np.isin(sem, list(MOVING_IDS)).sum())
+        assert moving == info.num_moving_points[i]
+        if first <= i <= last:
+            assert moving == 0
+            assert not _boxes(seq, i).moving.any()
+    assert info.num_moving_points.sum() > 0
+
+
+def test_scene_contents(small: tuple[SynthSequenceInfo, SemanticKITTISequence]) -> None:
+    _, seq = small
+    ids: set[int] = set()
+    names: set[str] = set()
+    for i in range(0, len(seq), 4):
+        ids |= set(np.unique(seq.labels(i)[0]).tolist())
+        names |= set(_boxes(seq, i).names.tolist())
+    assert {10, 252, 40, 48, 50, 70, 71, 72, 80} <= ids
+    assert ids & {30, 254} and ids & {31, 253}
+    assert names == {"car", "pedestrian", "cyclist"}
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def _grid_index(points: np.ndarray, cfg: SynthConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Beam row, azimuth column and angular error (rad) of each point's ray."""
+    p = points[:, :3].astype(np.float64)
+    el = np.arctan2(p[:, 2], np.hypot(p[:, 0], p[:, 1]))
+    beams = beam_elevations(cfg.num_beams, cfg.fov_up_deg, cfg.fov_down_deg, cfg.beam_layout)
+    row = np.abs(el[:, None] - beams[None, :]).argmin(axis=1)
+    step = 2 * np.pi / cfg.num_azimuth
+    col = np.floor(((np.pi - np.arctan2(p[:, 1], p[:, 0])) / step) % cfg.num_azimuth).astype(int)
+    az_c = np.pi - (col + 0.5) * step
+    err = np.maximum(
+        np.abs(el - beams[row]),
+        np.abs(np.angle(np.exp(1j * (np.arctan2(p[:, 1], p[:, 0]) - az_c)))),
+    )
+    return row, col, err
+
+
+def test_one_return_per_ray_on_the_grid(
+    small: tuple[SynthSequenceInfo, SemanticKITTISequence],
+) -> None:
+    _, seq = small
+    cfg = SynthConfig(**SMALL)
+    pts = seq.scan(4)
+    row, col, err = _grid_index(pts, cfg)
+    assert err.max() < 1e-5  # points lie on the grid rays (noise is along the ray)
+    assert len(np.unique(row * cfg.num_azimuth + col)) == len(pts)
+
+
+def test_ground_points_form_rings(small: tuple[SynthSequenceInfo, SemanticKITTISequence]) -> None:
+    _, seq = small
+    cfg = SynthConfig(**SMALL)
+    pts = seq.scan(0)
+    sem, _ = seq.labels(0)
+    road = pts[sem == 40]
+    row, _, _ = _grid_index(road, cfg)
+    beams = beam_elevations()
+    rings = 0
+    for b in np.unique(row):
+        r = np.hypot(road[row == b, 0], road[row == b, 1]).astype(np.float64)
+        if len(r) < 50:
+            continue
+        expected = cfg.sensor_height / math.tan(-beams[b])
+        assert np.median(r) == pytest.approx(expected, rel=0.01)
+        assert np.std(r) < 1.5 * cfg.range_noise  # only the range noise spreads a ring
+        rings += 1
+    assert rings >= 30
+    np.testing.assert_allclose(road[:, 2], -cfg.sensor_height, atol=0.06)
+
+
+def _bev(points: np.ndarray, res: float = 0.4, extent: float = 40.0) -> set[int]:
+    idx = np.floor((points[:, :2] + extent) / res).astype(int)
+    ok = (idx >= 0).all(axis=1) & (idx < 2 * extent / res).all(axis=1)
+    return set((idx[ok, 0] * 10_000 + idx[ok, 1]).tolist())
+
+
+@pytest.mark.parametrize("t", [10, 20])  # straight on, and in the turn
+def test_pose_compensation_aligns_static_buildings(
+    small: tuple[SynthSequenceInfo, SemanticKITTISequence], t: int
+) -> None:
+    _, seq = small
+    cur, prev = seq.scan(t), seq.scan(t - 1)
+    cur_b, prev_b = cur[seq.labels(t)[0] == 50], prev[seq.labels(t - 1)[0] == 50]
+    rel = np.linalg.inv(seq.poses[t]) @ seq.poses[t - 1]  # p_t = inv(T_t) . T_{t-1} . p
+    comp = (rel @ np.c_[prev_b[:, :3], np.ones(len(prev_b))].T).T[:, :3]
+    assert np.linalg.norm(rel[:3, 3]) > 0.3  # the ego moved
+    cells = _bev(cur_b)
+
+    def iou(other: set[int]) -> float:
+        return len(cells & other) / len(cells | other)
+
+    iou_comp, iou_raw = iou(_bev(comp)), iou(_bev(prev_b[:, :3]))
+    assert iou_comp > 0.6 and iou_comp > iou_raw + 0.25, (iou_comp, iou_raw)
+    # nearest-neighbour distance of compensated building points to the current ones
+    sample = comp[:: max(1, len(comp) // 400)]
+    d = np.sqrt(((sample[:, None, :] - cur_b[None, :, :3]) ** 2).sum(-1)).min(axis=1)
+    assert np.median(d) < 0.15
+
+
+def _mini_grid() -> synth._RayGrid:
+    return synth._RayGrid(SynthConfig(num_azimuth=720, max_range=100.0))
+
+
+def _cast(prims: dict[int, synth._Prims], grid: synth._RayGrid) -> synth._Hits:
+    n = grid.num_rays
+    hits = synth._Hits(np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros(n))
+    synth._cast(grid, prims, hits, 0, 100.0)
+    return hits
+
+
+def test_first_hit_occlusion_mini_scene() -> None:
+    grid = _mini_grid()
+    b = synth._PrimBuilder()
+    b.box((10.0, 0.0, -0.9), (4.0, 2.0, 1.6), 0.0, 10, 0.5)  # car, owner 0
+    b.box((25.0, 0.0, 3.0), (4.0, 30.0, 12.0), 0.0, 50, 0.3)  # wall behind it, owner 1
+    hits = _cast(b.build(), grid)
+    dx, dy, dz = grid.dx, grid.dy, grid.dz
+    # independent slab test for the axis-aligned car box x 8..12, y -1..1, z -1.7..-0.1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tx = np.sort(np.stack([8.0 / dx, 12.0 / dx]), axis=0)
+        ty = np.sort(np.stack([-1.0 / dy, 1.0 / dy]), axis=0)
+        tz = np.sort(np.stack([-1.7 / dz, -0.1 / dz]), axis=0)
+    t_near = np.maximum(np.maximum(tx[0], ty[0]), tz[0])
+    t_far = np.minimum(np.minimum(tx[1], ty[1]), tz[1])
+    through_car = (t_near <= t_far) & (t_near > 0)
+    assert through_car.sum() > 100
+    assert (hits.owner[through_car] == 0).all()  # nothing of the wall behind the car
+    np.testing.assert_allclose(hits.depth[through_car], t_near[through_car], rtol=1e-9)
+    wall = hits.owner == 1
+    assert wall.sum() > 1000 and not through_car[wall].any()
+    # the wall's front face is the plane x = 23
+    np.testing.assert_allclose((hits.depth * dx)[wall], 23.0, atol=1e-9)
+
+
+def test_culling_matches_brute_force_and_surfaces() -> None:
+    """Windows (wrap-around at +-180 deg, primitives around the sensor) lose no hit."""
+    grid = _mini_grid()
+    b = synth._PrimBuilder()
+    b.box((-20.0, 0.0, 0.0), (2.0, 10.0, 4.0), 0.3, 50, 0.3)  # straddles azimuth +-180 deg
+    b.box((0.0, 0.0, 1.0), (60.0, 60.0, 0.4), 0.2, 52, 0.3)  # roof over the sensor
+    b.box((0.5, 0.0, -2.0), (14.0, 14.0, 0.8), 0.0, 44, 0.3)  # platform under it
+    b.box((6.0, 6.0, -1.0), (3.0, 1.0, 1.5), 1.0, 10, 0.3)
+    b.cylinder(8.0, -5.0, -1.7, 2.0, 0.15, 80, 0.4)
+    b.cylinder(-15.0, 0.2, -1.7, -0.4, 0.3, 30, 0.4)  # top cap below the sensor
+    b.cylinder(0.0, 0.0, -1.7, 3.0, 1.5, 80, 0.4)  # sensor inside: rays start inside
+    b.ellipsoid((-12.0, -0.3, 0.0), (2.0, 1.0, 3.0), 0.5, 70, 0.4)
+    b.ellipsoid((3.0, -9.0, 2.0), (1.5, 2.5, 1.0), -0.7, 70, 0.4)
+    prims = b.build()
+    hits = _cast(prims, grid)
+    brute = np.full(grid.num_rays, np.inf)
+    for kind, p in prims.items():
+        prim = np.repeat(np.arange(len(p)), grid.num_rays)
+        ray = np.tile(np.arange(grid.num_rays), len(p))
+        sel, t, _ = synth._HITTERS[kind](grid, p, prim, ray)
+        np.minimum.at(brute, ray[sel], t)
+    assert np.isfinite(brute).sum() > 10_000
+    np.testing.assert_array_equal(hits.depth, brute)
+    # hit points lie on the surface of their primitive
+    offsets = {synth._BOX: 0, synth._CYL: 4, synth._ELL: 7}
+    pts = (
+        np.stack([grid.dx, grid.dy, grid.dz], axis=1)
+        * np.where(np.isfinite(hits.depth), hits.depth, 0)[:, None]
+    )
+    for kind, p in prims.items():
+        for j in range(len(p)):
+            on = hits.owner == offsets[kind] + j
+            q = pts[on] - p.center[j]
+            c, s = math.cos(p.yaw[j]), math.sin(p.yaw[j])
+            local = np.stack(
+                [c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1], q[:, 2]], axis=1
+            )
+            u = local / p.half[j]
+            if kind == synth._BOX:
+                np.testing.assert_allclose(np.abs(u).max(axis=1), 1.0, atol=1e-9)
+            elif kind == synth._CYL:
+                on_side = np.hypot(u[:, 0], u[:, 1])
+                assert ((np.abs(on_side - 1) < 1e-9) | (np.abs(u[:, 2] - 1) < 1e-9)).all()
+            else:
+                np.testing.assert_allclose((u**2).sum(axis=1), 1.0, atol=1e-9)
+    assert (hits.owner == 4 + 2).sum() == 0  # seen from inside: no hit on the big cylinder
