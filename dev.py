@@ -3,7 +3,7 @@
 
     python3 dev.py run    # .venv + the main job on the built-in synthetic default
     python3 dev.py test   # .venv + ruff (lint, format check) + mypy + pytest
-    python3 dev.py bench  # .venv + the preprocessing and generator benchmarks
+    python3 dev.py bench  # .venv + the data and model benchmarks (bevmtl-bench data, model)
 
 Extra arguments after the verb go to the job (``run``) or to pytest (``test``). Only the standard
 library is used here, so this works on a machine that has nothing but Python >= 3.10 and pip.
@@ -61,7 +61,11 @@ def main(argv: list[str]) -> int:
         if verb == "run":
             _run(py, "-m", "bevmtl.cli.main", *rest)
         elif verb == "bench":
-            _run(py, "-m", "bevmtl.cli.bench", *rest)
+            if rest:
+                _run(py, "-m", "bevmtl.cli.bench", *rest)
+            else:
+                _run(py, "-m", "bevmtl.cli.bench", "data")
+                _run(py, "-m", "bevmtl.cli.bench", "model")
         else:
             _run(py, "-m", "ruff", "check", ".")
             _run(py, "-m", "ruff", "format", "--check", ".")

@@ -1,14 +1,20 @@
-"""``bevmtl-bench``: preprocessing and generator throughput on one CPU core.
+"""``bevmtl-bench``: single-core preprocessing and generator figures, and model figures.
 
-    bevmtl-bench                      # synthetic window (generated in a temp folder)
-    bevmtl-bench --sequence DIR       # a SemanticKITTI sequence folder (labels optional)
+    bevmtl-bench data                 # synthetic window (generated in a temp folder)
+    bevmtl-bench data --sequence DIR  # a SemanticKITTI sequence folder (labels optional)
+    bevmtl-bench model                # parameters, size, MACs, CPU latency, training throughput
 
-Prints, per stage, the median and 90th percentile over ``--repeat`` runs of one window of T scans:
-reading the files, explicit compensation of the past scans (``compensate_window``), rasterising
-one scan, the labels of frame t, and the whole window as the data pipeline runs it
-(``BEVEncoder.encode_window``: compensation folded into rasterisation + labels). Then the
-synthetic generator's scans per second. The process pins itself to one core and BLAS/OpenMP to
-one thread, so the figures are single-core ones.
+``data`` prints, per stage, the median and 90th percentile over ``--repeat`` runs of one window
+of T scans: reading the files, explicit compensation of the past scans (``compensate_window``),
+rasterising one scan, the labels of frame t, and the whole window as the data pipeline runs it
+(``BEVEncoder.encode_window``: compensation folded into rasterisation + labels); then the
+synthetic generator's scans per second. It pins itself to one core and BLAS/OpenMP to one
+thread, so the figures are single-core ones.
+
+``model`` builds the configured LiMoSeg model (``conf/train.yaml`` defaults, any overrides
+after ``--``) and prints parameters, FP32 size, GMAC per inference at the configured grid,
+batch-1 CPU latency with 1 and 2 threads (eager, NCHW and channels-last), training samples/s,
+and data-loader samples/s measured on its own.
 """
 
 from __future__ import annotations
@@ -119,36 +125,107 @@ def bench_generator(frames: int, repeat: int) -> None:
     )
 
 
+def bench_model(overrides: list[str], repeat: int, train_steps: int, loader_batches: int) -> None:
+    """Print model size, MACs, latency and training/data-loader throughput."""
+    import torch
+    from hydra import compose, initialize_config_module
+
+    from bevmtl.config import build
+    from bevmtl.models.profile import count_macs, count_parameters, fp32_size_mb, latency_ms
+
+    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
+        cfg = compose("train", overrides=["paths.output_dir=.", *overrides])
+    grid = build(cfg.data.grid)
+    t, c = int(cfg.data.num_frames), len(cfg.data.channels)
+    model = build(cfg.model).eval()
+    x = torch.rand(1, t, c, *grid.shape)
+    batch = {"bev": x}
+    print(f"model: {[*model.tasks]} at {grid.shape[0]}x{grid.shape[1]} cells, T={t}, C={c}")
+    print(f"  parameters {count_parameters(model):,}   FP32 {fp32_size_mb(model):.2f} MB")
+    head = model.tasks["motion"].head if "motion" in model.tasks else model
+    macs = count_macs(head, (x,))
+    if model.backbone is not None:
+        macs += count_macs(model.backbone, (x[:, 0],))
+    print(f"  {macs / 1e9:.2f} GMAC per inference (T={t} frames)")
+    for threads in (1, 2):
+        for cl in (False, True):
+            med, p90 = latency_ms(head, (x,), threads=threads, repeat=repeat, channels_last=cl)
+            layout = "channels-last" if cl else "NCHW"
+            print(f"  latency batch 1, {threads} thread(s), {layout:13s}: {med:7.1f} ms", end="")
+            print(f" (p90 {p90:.1f})")
+    # Training throughput on random data (the loader is measured separately below).
+    model.train()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    bs = int(cfg.data.batch_size)
+    xb = torch.rand(bs, t, c, *grid.shape)
+    yb = (torch.rand(bs, *grid.shape) < 0.02).long()
+    task = model.tasks["motion"]
+    torch.set_num_threads(2)
+    for k in range(train_steps + 1):
+        if k == 1:
+            t0 = time.perf_counter()
+        out = model({"bev": xb})["motion"]
+        loss = sum(task.loss(out, {"motion": yb}).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    dt = time.perf_counter() - t0
+    print(f"  training (2 threads, batch {bs}): {train_steps * bs / dt:.2f} samples/s")
+    del batch
+    dm = build(cfg.data)
+    dm.prepare_data()
+    dm.setup("fit")
+    for workers in (0, 2):
+        dm.num_workers = workers
+        loader = dm.train_dataloader()
+        it = iter(loader)
+        next(it)
+        t0 = time.perf_counter()
+        n = 0
+        for _ in range(loader_batches):
+            try:
+                n += len(next(it)["meta"])
+            except StopIteration:
+                break
+        rate = n / (time.perf_counter() - t0)
+        print(f"  data loader ({workers} workers, cache={dm.cache}): {rate:.1f} samples/s")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bevmtl-bench", description=__doc__.split("\n\n")[0])
-    ap.add_argument(
-        "--sequence", type=Path, help="SemanticKITTI sequence folder (default: synthetic)"
-    )
-    ap.add_argument("--poses-file", default="poses.txt")
-    ap.add_argument("--frame", type=int, default=None, help="window end position (default: T-1)")
-    ap.add_argument("--num-frames", type=int, default=3, help="window length T")
-    ap.add_argument("--repeat", type=int, default=30)
-    ap.add_argument("--generator-frames", type=int, default=5)
-    ap.add_argument("--generator-repeat", type=int, default=2)
-    ap.add_argument("--skip-generator", action="store_true")
-    args = ap.parse_args(argv)
+    sub = ap.add_subparsers(dest="what")
+    data = sub.add_parser("data", help="preprocessing and generator (default)")
+    data.add_argument("--sequence", type=Path, help="SemanticKITTI sequence (default: synthetic)")
+    data.add_argument("--poses-file", default="poses.txt")
+    data.add_argument("--frame", type=int, default=None, help="window end position (default: T-1)")
+    data.add_argument("--num-frames", type=int, default=3, help="window length T")
+    data.add_argument("--repeat", type=int, default=30)
+    data.add_argument("--generator-frames", type=int, default=5)
+    data.add_argument("--generator-repeat", type=int, default=2)
+    data.add_argument("--skip-generator", action="store_true")
+    model = sub.add_parser("model", help="model size, MACs, latency, throughput")
+    model.add_argument("--repeat", type=int, default=10)
+    model.add_argument("--train-steps", type=int, default=3)
+    model.add_argument("--loader-batches", type=int, default=5)
+    model.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. experiment=quickstart")
+    args = ap.parse_args(argv if argv is not None else None)
+    if args.what == "model":
+        bench_model(args.overrides, args.repeat, args.train_steps, args.loader_batches)
+        return 0
+    if args.what is None:
+        args = ap.parse_args(["data", *(argv or [])])
     print(f"bevmtl-bench: {_pin_one_core()}, OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}")
     t = args.num_frames - 1 if args.frame is None else args.frame
     print("preprocessing:")
     if args.sequence is not None:
-        bench_preprocessing(
-            SemanticKITTISequence(args.sequence, poses_file=args.poses_file),
-            t,
-            args.num_frames,
-            args.repeat,
-        )
+        seq = SemanticKITTISequence(args.sequence, poses_file=args.poses_file)
+        bench_preprocessing(seq, t, args.num_frames, args.repeat)
     else:
         from bevmtl.data.synth import SynthConfig, generate_sequence
 
         with tempfile.TemporaryDirectory() as tmp:
-            generate_sequence(
-                Path(tmp) / "00", SynthConfig(num_frames=max(t + 1, args.num_frames)), seed=0
-            )
+            cfg = SynthConfig(num_frames=max(t + 1, args.num_frames))
+            generate_sequence(Path(tmp) / "00", cfg, seed=0)
             bench_preprocessing(
                 SemanticKITTISequence(Path(tmp) / "00"), t, args.num_frames, args.repeat
             )

@@ -1,158 +1,132 @@
-"""The main job on the built-in synthetic default (``python3 dev.py run``).
+"""The main job (``python3 dev.py run``): train and evaluate LiMoSeg on the synthetic default.
 
-Until the training system lands this job exercises the whole data layer end to end: it generates
-a synthetic LiDAR sequence in the SemanticKITTI layout (or reads ``--data``), builds every window
-of T scans, motion-compensates and rasterises it exactly as training will, and writes BEV
-pictures (paper Fig. 1 style: frames t, t-1, t-2 as red, green, blue; next to it the motion
-labels) plus a ``summary.json`` with per-window statistics.
+1. generates the synthetic default under ``data/synthetic`` if it is absent (3 sequences of 60
+   scans: 00 and 01 train, 02 validation);
+2. trains LiMoSeg with ``experiment=quickstart`` (``bevmtl-train``; sized for a 2-core CPU);
+3. evaluates the best checkpoint on the validation sequence (``bevmtl-eval``: metrics table,
+   official ``.label`` predictions);
+4. writes BEV pictures of validation windows: frames t, t-1, t-2 as red, green, blue (paper
+   Fig. 1), the ground-truth motion mask and the predicted one.
+
+Everything goes to ``outputs/main/`` (checkpoints, TensorBoard and CSV logs, ``metrics.md``,
+``predictions/``, ``bev_*.png``). Extra arguments are Hydra overrides for training, e.g.
+``python3 dev.py run trainer.max_epochs=5`` or ``python3 dev.py run data=semantickitti
+data.root=/data/semantickitti experiment=limoseg``.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from hydra import compose, initialize_config_module
+from hydra.core.global_hydra import GlobalHydra
+from omegaconf import DictConfig
 
-from bevmtl.data.bev import BEVEncoder
-from bevmtl.data.labels import IGNORE, MOVING
-from bevmtl.data.semantickitti import SemanticKITTIIndex
-from bevmtl.fileio import atomic_write_text
+from bevmtl.config import register_resolvers
 from bevmtl.viz import frames_rgb, mask_rgb, save_png
 
 log = logging.getLogger("bevmtl.main")
 
-
-def _synthetic_root(out: Path, frames: int, seed: int) -> Path:
-    """Generate (or reuse, when its config matches) the synthetic default under ``out``."""
-    from dataclasses import asdict
-
-    from bevmtl.data.synth import SynthConfig, generate_dataset
-
-    cfg = SynthConfig(num_sequences=1, num_frames=frames, seed=seed)
-    root = out / "synthetic"
-    stamp = root / "synth_config.json"
-    wanted = json.dumps(asdict(cfg), sort_keys=True)
-    if stamp.exists() and stamp.read_text() == wanted:
-        log.info("reusing synthetic data in %s", root)
-        return root
-    t0 = time.perf_counter()
-    generate_dataset(root, cfg, overwrite=True)
-    atomic_write_text(stamp, wanted)
-    log.info("generated %d synthetic scans in %.1f s -> %s", frames, time.perf_counter() - t0, root)
-    return root
+DATA_KEYS = ("data", "paths.data_dir")
 
 
-def run(
-    out: Path,
-    data: Path | None,
-    frames: int,
-    seed: int,
-    num_frames: int,
-    pictures: int,
-    poses_file: str = "poses.txt",
-) -> dict[str, Any]:
-    """Run the job; returns the summary that is also written to ``out/summary.json``."""
-    out.mkdir(parents=True, exist_ok=True)
-    root = data if data is not None else _synthetic_root(out, frames, seed)
-    names = sorted(p.name for p in (root / "sequences").iterdir() if p.is_dir())
-    index = SemanticKITTIIndex(
-        root,
-        split="all",
-        splits={"all": names},
-        num_frames=num_frames,
-        poses_file=poses_file,
-        require_labels=False,
-    )
-    enc = BEVEncoder()
-    rows = []
-    encoded = []
-    t_total = 0.0
-    for k in range(len(index)):
-        window = index[k]
-        t0 = time.perf_counter()
-        sample = enc.encode_window(window)
-        t_total += time.perf_counter() - t0
-        moving = int((sample.motion == MOVING).sum()) if sample.motion is not None else None
-        ignored = float((sample.motion == IGNORE).mean()) if sample.motion is not None else None
-        rows.append(
-            {
-                "sequence": window.sequence,
-                "frame": window.frame_ids[0],
-                "points": len(window.frames[0].points),
-                "points_in_grid": int((sample.cells >= 0).sum()),
-                "moving_cells": moving,
-                "ignore_fraction": ignored,
-                "padded": list(window.padded),
-            }
-        )
-        encoded.append((window.sequence, window.frame_ids[0], sample, moving or 0))
-    # Pictures: prefer full (unpadded) windows with the most moving cells.
-    full = [e for e in encoded if not any(e[2].padded)] or encoded
-    chosen = sorted(full, key=lambda e: -e[3])[:pictures]
+def _compose(name: str, overrides: list[str]) -> DictConfig:
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
+        return compose(name, overrides=overrides)
+
+
+def _pictures(evaluated: dict[str, Any], out: Path, count: int) -> list[Path]:
+    """Fig.-1-style pictures of the validation windows with the most moving cells."""
+    from bevmtl.cli.eval import load_checkpoint
+    from bevmtl.config import build
+
+    cfg_dict, state = load_checkpoint(evaluated["ckpt"])
+    model = build(cfg_dict["model"]).eval()
+    model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
+    dataset = evaluated["datamodule"].datasets["test"]
+    moving = [int((dataset[i]["motion"] == 1).sum()) for i in range(len(dataset))]
     written = []
-    for seq, frame, sample, _ in sorted(chosen, key=lambda e: (e[0], e[1])):
-        image = frames_rgb(sample.bev)
-        if sample.motion is not None:
-            gap = np.full((image.shape[0], 8, 3), 255, dtype=np.uint8)
-            image = np.concatenate([image, gap, mask_rgb(sample.motion)], axis=1)
-        written.append(str(save_png(out / f"bev_{seq}_{frame:06d}.png", image)))
-    summary: dict[str, Any] = {
-        "data": str(root),
-        "windows": len(index),
-        "num_frames": num_frames,
-        "grid": enc.grid.to_dict(),
-        "channels": list(enc.channels),
-        "preprocess_ms_per_window": 1e3 * t_total / max(1, len(index)),
-        "pictures": written,
-        "per_window": rows,
-    }
-    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
-    return summary
-
-
-def _report(summary: dict[str, Any], path: Path) -> str:
-    per = summary["per_window"]
-    moving = [r["moving_cells"] for r in per if r["moving_cells"] is not None]
-    lines = [
-        f"data: {summary['data']}",
-        f"windows: {summary['windows']} (T={summary['num_frames']}), grid "
-        f"{summary['grid']['shape']}, channels {summary['channels']}",
-        f"points per scan: {np.mean([r['points'] for r in per]):.0f} mean, "
-        f"{np.mean([r['points_in_grid'] for r in per]):.0f} in the grid",
-    ]
-    if moving:
-        lines.append(
-            f"moving cells per window: {np.mean(moving):.0f} mean; "
-            f"{sum(m == 0 for m in moving)} windows without motion"
+    for i in sorted(np.argsort(moving)[::-1][:count].tolist()):
+        sample = dataset[i]
+        with torch.inference_mode():
+            logits = model({"bev": sample["bev"][None]})["motion"]["logits"][0]
+        pred = logits.argmax(0).numpy().astype(np.uint8)
+        truth = sample["motion"].numpy().astype(np.uint8)
+        pred[truth == 255] = 255  # draw predictions only where there is something to predict
+        gap = np.full((truth.shape[0], 6, 3), 255, dtype=np.uint8)
+        image = np.concatenate(
+            [frames_rgb(sample["bev"].numpy()), gap, mask_rgb(truth), gap, mask_rgb(pred)], axis=1
         )
-    lines.append(f"preprocessing: {summary['preprocess_ms_per_window']:.1f} ms per window")
-    lines += [f"picture: {p}" for p in summary["pictures"]]
-    lines.append(f"summary: {path}")
-    return "\n".join(lines)
+        meta = sample["meta"]
+        written.append(save_png(out / f"bev_{meta['sequence']}_{meta['frame']:06d}.png", image))
+    return written
+
+
+def run(out: Path, overrides: list[str], pictures: int = 3) -> dict[str, Any]:
+    """Train, evaluate and draw; returns the evaluation metrics and the paths written."""
+    from bevmtl.cli.eval import evaluate
+    from bevmtl.cli.train import train
+
+    t0 = time.perf_counter()
+    train_cfg = _compose("train", ["experiment=quickstart", f"paths.output_dir={out}", *overrides])
+    fit = train(train_cfg)
+    t_train = time.perf_counter() - t0
+    best = fit.get("best_model_path")
+    if not best:
+        raise RuntimeError("training wrote no checkpoint")
+    data_overrides = [o for o in overrides if o.split("=")[0].lstrip("+~").startswith(DATA_KEYS)]
+    grid = train_cfg.data.grid
+    eval_cfg = _compose(
+        "eval",
+        [
+            f"ckpt_path={best}",
+            f"paths.output_dir={out}",
+            "split=" + str(train_cfg.data.val_split),
+            f"data.grid.x_range=[{grid.x_range[0]},{grid.x_range[1]}]",
+            f"data.grid.y_range=[{grid.y_range[0]},{grid.y_range[1]}]",
+            f"data.grid.resolution={grid.resolution}",
+            *data_overrides,
+        ],
+    )
+    holder: dict[str, Any] = {}
+    metrics = evaluate(eval_cfg, keep=holder)
+    images = _pictures({"ckpt": best, **holder}, out, pictures) if pictures else []
+    return {
+        "metrics": metrics,
+        "train_seconds": t_train,
+        "total_seconds": time.perf_counter() - t0,
+        "checkpoint": best,
+        "pictures": [str(p) for p in images],
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="bevmtl", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="bevmtl-main", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("outputs/main"), help="output folder")
-    ap.add_argument("--data", type=Path, help="SemanticKITTI root instead of the synthetic default")
-    ap.add_argument(
-        "--poses-file", default="poses.txt", help="poses file name inside each sequence"
-    )
-    ap.add_argument("--frames", type=int, default=40, help="synthetic scans to generate")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--num-frames", type=int, default=3, help="window length T")
-    ap.add_argument("--pictures", type=int, default=3, help="BEV pictures to write")
+    ap.add_argument("--pictures", type=int, default=3, help="validation pictures to draw")
+    ap.add_argument("overrides", nargs="*", help="Hydra overrides for training")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    summary = run(
-        args.out, args.data, args.frames, args.seed, args.num_frames, args.pictures, args.poses_file
-    )
-    print(_report(summary, args.out / "summary.json"))
+    register_resolvers()
+    result = run(args.out.resolve(), args.overrides, args.pictures)
+    m = result["metrics"]
+    print()
+    print("LiMoSeg on the synthetic validation sequence (BEV moving IoU, point moving IoU):")
+    for key in sorted(m):
+        if "iou" in key:
+            print(f"  {key:<34s} {m[key]:.4f}")
+    print(f"trained in {result['train_seconds']:.0f} s, total {result['total_seconds']:.0f} s")
+    print(f"checkpoint: {result['checkpoint']}")
+    for p in result["pictures"]:
+        print(f"picture: {p}")
+    print(f"metrics table: {args.out / 'metrics.md'}")
     return 0
 
 

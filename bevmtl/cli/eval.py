@@ -1,0 +1,160 @@
+"""``bevmtl-eval``: score a checkpoint on a split, write official predictions, print a table.
+
+    bevmtl-eval ckpt_path=outputs/train/<run>/checkpoints/last.ckpt
+    bevmtl-eval ckpt_path=... data=semantickitti data.root=/data/semantickitti split=val
+
+The model is rebuilt from the config stored in the checkpoint (``hparams["config"]``; the
+checkpoint loads with ``torch.load(weights_only=True)``). Predictions go to
+``<predictions_dir>/sequences/NN/predictions/NNNNNN.label`` (9 static / 251 moving per point,
+points outside the grid static), the layout semantic-kitti-api's ``evaluate_mos.py`` reads.
+The metrics table is printed and saved as ``metrics.json`` and ``metrics.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import hydra
+import torch
+from omegaconf import DictConfig
+
+from bevmtl.config import build, register_resolvers
+from bevmtl.fileio import atomic_write_text
+
+log = logging.getLogger("bevmtl.eval")
+
+__all__ = ["evaluate", "load_checkpoint", "main"]
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unreadable or does not fit the configured model."""
+
+
+def load_checkpoint(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """``(config, state_dict)`` of a bevmtl checkpoint, read with ``weights_only=True``."""
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"ckpt_path={p}: file not found")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types for foreign or broken files
+        raise CheckpointError(f"ckpt_path={p}: not a loadable checkpoint ({err})") from err
+    config = (ckpt.get("hyper_parameters") or {}).get("config")
+    if not isinstance(config, dict) or "model" not in config:
+        raise CheckpointError(f"ckpt_path={p}: no bevmtl model config in its hyper_parameters")
+    return config, ckpt["state_dict"]
+
+
+def _check_data(ckpt_cfg: dict[str, Any], data: Any, path: str) -> None:
+    trained = ckpt_cfg.get("data", {})
+    now = {"num_frames": data.num_frames, "channels": list(data.encoder.channels)}
+    for key, value in now.items():
+        if key in trained and trained[key] != value:
+            raise CheckpointError(
+                f"ckpt_path={path}: trained with data.{key}={trained[key]}, configured {value}"
+            )
+    if "grid" in trained:
+        g = trained["grid"]
+        shape = data.grid.shape
+        if [g.get("x_range"), g.get("y_range"), g.get("resolution")] != [
+            list(data.grid.x_range),
+            list(data.grid.y_range),
+            data.grid.resolution,
+        ]:
+            raise CheckpointError(f"ckpt_path={path}: trained on grid {g}, configured {shape}")
+
+
+def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, float]:
+    """Run the evaluation described by ``cfg`` (see ``conf/eval.yaml``); returns the metrics.
+
+    ``keep``, if given, receives the ``datamodule`` and ``module`` used (for callers that go on
+    to draw or export).
+    """
+    import pytorch_lightning as pl
+
+    from bevmtl.data.semantickitti import write_predictions
+    from bevmtl.training import BEVMTLModule
+
+    ckpt_cfg, state = load_checkpoint(cfg.ckpt_path)
+    datamodule = build(cfg.data)
+    _check_data(ckpt_cfg, datamodule, cfg.ckpt_path)
+    model = build(ckpt_cfg["model"])
+    try:
+        missing = model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
+    except RuntimeError as err:
+        first = str(err).splitlines()[1].strip() if "\n" in str(err) else str(err)
+        raise CheckpointError(
+            f"ckpt_path={cfg.ckpt_path}: weights do not fit the model in its config ({first})"
+        ) from err
+    del missing
+    module = BEVMTLModule(model, optimizer=torch.optim.SGD, run_config=ckpt_cfg)
+    split = cfg.split
+    if split not in datamodule.splits:
+        raise ValueError(f"split={split!r} is not one of data.splits {sorted(datamodule.splits)}")
+    datamodule.test_split = split
+    datamodule.batch_size = int(cfg.batch_size)
+    trainer = pl.Trainer(
+        accelerator=cfg.trainer.accelerator,
+        devices=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+    )
+    results = trainer.test(module, datamodule=datamodule, verbose=False)
+    metrics = {k.replace("test/", f"{split}/", 1): float(v) for k, v in results[0].items()}
+    if cfg.write_predictions:
+        n = _write_predictions(module, datamodule, Path(cfg.predictions_dir), write_predictions)
+        log.info("wrote %d prediction files under %s", n, cfg.predictions_dir)
+    out = Path(cfg.paths.output_dir)
+    table = _table(metrics)
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
+    atomic_write_text(out / "metrics.md", table + "\n")
+    print(table)
+    if keep is not None:
+        keep.update(datamodule=datamodule, module=module)
+    return metrics
+
+
+def _write_predictions(module: Any, datamodule: Any, root: Path, write: Any) -> int:
+    from bevmtl.tasks.motion import points_from_cells
+
+    task = dict(module.model.tasks).get("motion")
+    if task is None:
+        return 0
+    module.eval()
+    n = 0
+    with torch.inference_mode():
+        for batch in datamodule.test_dataloader():
+            moving = task.decode(module.model(batch)["motion"])["moving"]
+            for b, meta in enumerate(batch["meta"]):
+                flags = points_from_cells(moving[b], batch["point_cells"][b])
+                path = (
+                    root
+                    / "sequences"
+                    / meta["sequence"]
+                    / "predictions"
+                    / f"{meta['frame']:06d}.label"
+                )
+                write(path, flags.cpu().numpy())
+                n += 1
+    return n
+
+
+def _table(metrics: dict[str, float]) -> str:
+    rows = ["| metric | value |", "|---|---|"]
+    rows += [f"| {k} | {v:.4f} |" for k, v in sorted(metrics.items())]
+    return "\n".join(rows)
+
+
+@hydra.main(version_base="1.3", config_path="pkg://bevmtl.conf", config_name="eval")
+def main(cfg: DictConfig) -> None:
+    evaluate(cfg)
+
+
+register_resolvers()
+
+if __name__ == "__main__":
+    main()

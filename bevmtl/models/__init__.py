@@ -1,0 +1,1 @@
+"""Networks: BEVDetNet blocks and backbone, residual layer, multi-task model (torch only)."""

@@ -1,0 +1,66 @@
+"""The multi-task model: an optional shared backbone and a ``ModuleDict`` of tasks.
+
+``forward(batch)`` returns ``{task_name: raw outputs}`` for every task, the same in training and
+evaluation (DESIGN.md §4). Tasks that take the backbone's features receive them; the LiMoSeg
+motion task alone needs no backbone (its per-frame encoders are its own), so ``backbone`` may be
+``None``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Mapping
+from typing import Any, Protocol, cast
+
+import torch
+from torch import nn
+
+__all__ = ["MultiTaskModel", "Task"]
+
+
+class Task(Protocol):
+    """What the training system relies on in a task module (DESIGN.md §4)."""
+
+    metrics: Any
+    metrics_on_train: bool
+
+    def __call__(
+        self, features: dict[str, torch.Tensor] | None, batch: Mapping[str, Any]
+    ) -> Any: ...
+
+    def build_targets(self, batch: Mapping[str, Any]) -> dict[str, Any] | None: ...
+
+    def loss(self, outputs: Any, targets: dict[str, Any]) -> dict[str, torch.Tensor]: ...
+
+    def update_metrics(self, stage: str, outputs: Any, targets: dict[str, Any]) -> None: ...
+
+    def decode(self, outputs: Any) -> dict[str, torch.Tensor]: ...
+
+
+class MultiTaskModel(nn.Module):
+    """Backbone + tasks.
+
+    Args:
+        tasks: task name -> task module (``build_targets``/``forward``/``loss``/... contract).
+        backbone: shared feature extractor applied to the current frame ``bev[:, 0]``
+            (``(B, C, H, W) -> dict of feature maps``), or ``None``.
+    """
+
+    def __init__(self, tasks: Mapping[str, nn.Module], backbone: nn.Module | None = None) -> None:
+        super().__init__()
+        if not tasks:
+            raise ValueError("model.tasks is empty: select at least one task (e.g. task=[motion])")
+        self.backbone = backbone
+        self.tasks = nn.ModuleDict(dict(tasks))
+
+    def named_tasks(self) -> Iterator[tuple[str, Task]]:
+        """``(name, task)`` pairs, typed by the task contract."""
+        for name, task in self.tasks.items():
+            yield name, cast(Task, task)
+
+    def forward(self, batch: Mapping[str, Any]) -> dict[str, dict[str, torch.Tensor]]:
+        """``batch["bev"]``: ``(B, T, C, H, W)``. Returns each task's raw output dict."""
+        bev = batch["bev"]
+        if bev.ndim != 5:
+            raise ValueError(f"batch['bev'] must be (B, T, C, H, W), got {tuple(bev.shape)}")
+        features = self.backbone(bev[:, 0]) if self.backbone is not None else None
+        return {name: task(features, batch) for name, task in self.named_tasks()}

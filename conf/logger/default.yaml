@@ -1,0 +1,10 @@
+tensorboard:
+  _target_: pytorch_lightning.loggers.TensorBoardLogger
+  save_dir: ${paths.output_dir}
+  name: tensorboard
+  version: ""
+csv:
+  _target_: pytorch_lightning.loggers.CSVLogger
+  save_dir: ${paths.output_dir}
+  name: csv
+  version: ""

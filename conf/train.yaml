@@ -1,0 +1,39 @@
+# bevmtl-train: compose a data source, tasks (each with its head and losses), an optimizer,
+# a trainer, callbacks and loggers. Presets live in experiment/ (`experiment=limoseg`).
+defaults:
+  - paths: default
+  - data: synthetic
+  - backbone: none
+  - task: [motion]
+  - optimizer: adamw
+  - scheduler: cosine
+  - trainer: cpu
+  - callbacks: default
+  - logger: default
+  - hydra: default
+  - experiment: null
+  - _self_
+
+task_name: train
+seed: 42
+# true makes every op deterministic (Lightning sets torch.use_deterministic_algorithms);
+# "warn" on GPU where some kernels have no deterministic version.
+deterministic: false
+# resume: a checkpoint path (e.g. outputs/train/<run>/checkpoints/last.ckpt)
+ckpt_path: null
+# the metric a sweep optimises and the checkpoint callback monitors
+optimized_metric: val/motion/bev_iou
+# evaluate the best checkpoint on the test split after fitting
+test_after_fit: true
+
+model:
+  _target_: bevmtl.models.multitask.MultiTaskModel
+  backbone: ${backbone}
+  tasks: ${tasks}
+
+module:
+  _target_: bevmtl.training.BEVMTLModule
+  optimizer: ${optimizer}
+  scheduler: ${scheduler}
+  scheduler_interval: epoch
+  task_weights: {}

@@ -1,0 +1,394 @@
+"""MotionSegTask: targets, losses, metrics (hand-computed confusion matrices), decode, overfit.
+
+The head is a tiny stand-in with MotionSegHead's call signature, so that these tests do not
+depend on heads/motion_seg.py.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from bevmtl.losses import LovaszSoftmax, WeightedCrossEntropy
+from bevmtl.tasks import MotionSegTask
+from bevmtl.tasks.motion import (
+    MovingIoU,
+    PointMovingIoU,
+    cell_frequencies,
+    points_from_cells,
+)
+
+IGN = 255
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class StandInHead(nn.Module):
+    """``(B, T, C, H, W) -> {"logits": (B, 2, H, W)}``: frames stacked as channels, 3 convs."""
+
+    def __init__(self, num_frames: int = 3, in_channels: int = 3, hidden: int = 16) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(num_frames * in_channels, hidden, 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(hidden, hidden, 3, padding=1),
+            nn.ReLU(),
+            nn.Conv2d(hidden, 2, 1),
+        )
+        self.seen_features: dict[str, torch.Tensor] | None = None
+
+    def forward(
+        self, frames: torch.Tensor, current_features: dict[str, torch.Tensor] | None = None
+    ) -> dict[str, torch.Tensor]:
+        self.seen_features = current_features
+        return {"logits": self.net(frames.flatten(1, 2))}
+
+
+# --- hand-computed frames (H = 2, W = 3) -------------------------------------------------------
+# Frame A: TP 1 (0,0), FN 1 (0,1), FP 1 (0,2), TN 2; the predicted-moving (1,1) is ignored.
+# Frame B: no moving ground truth: FP 2, TN 3, one ignored cell.
+# Frame C: TP 2, FN 1 (1,1), TN 2, one ignored cell.
+TARGETS = torch.tensor(
+    [
+        [[1, 1, 0], [0, IGN, 0]],
+        [[0, 0, 0], [0, 0, IGN]],
+        [[1, 0, 0], [1, 1, IGN]],
+    ]
+)
+PREDS = torch.tensor(
+    [
+        [[1, 0, 1], [0, 1, 0]],
+        [[1, 1, 0], [0, 0, 1]],
+        [[1, 0, 0], [1, 0, 0]],
+    ]
+).bool()
+# All frames: TP 3, FP 3, FN 2, TN 7 -> 3/8. Without frame B: TP 3, FP 1, FN 2 -> 3/6.
+CONFMAT_ALL = [[7, 3], [2, 3]]
+CONFMAT_SKIP = [[4, 1], [2, 3]]
+
+
+def as_logits(moving: torch.Tensor) -> torch.Tensor:
+    """``(B, 2, H, W)`` logits whose argmax is ``moving (B, H, W)``."""
+    m = moving.float()
+    return torch.stack([1 - m, m], dim=1) * 4.0 - 2.0
+
+
+def make_batch(b: int = 2, t: int = 3, h: int = 32, w: int = 64, labels: bool = True) -> dict:
+    g = torch.Generator().manual_seed(0)
+    batch: dict = {"bev": torch.rand(b, t, 3, h, w, generator=g), "meta": [{}] * b}
+    if labels:
+        batch["motion"] = torch.randint(0, 2, (b, h, w), generator=g).to(torch.uint8)
+        batch["motion"][:, :2] = IGN
+    return batch
+
+
+# --- BEV metrics -------------------------------------------------------------------------------
+
+
+def test_bev_iou_dataset_level_confusion_matrix():
+    metric = MovingIoU()
+    metric.update(PREDS, TARGETS)
+    assert metric.confmat.tolist() == CONFMAT_ALL
+    assert metric.compute().item() == pytest.approx(3 / 8)
+
+
+def test_bev_iou_skip_empty_frames_drops_frame_without_moving_gt():
+    metric = MovingIoU(skip_empty_frames=True)
+    metric.update(PREDS, TARGETS)
+    assert metric.confmat.tolist() == CONFMAT_SKIP
+    assert metric.compute().item() == pytest.approx(3 / 6)
+
+
+def test_bev_iou_merges_updates_not_averages():
+    # Frames A+B then C: per-batch IoUs 1/5 and 2/3, per-frame 1/3, 0, 2/3; dataset level is 3/8.
+    metric = MovingIoU()
+    metric.update(PREDS[:2], TARGETS[:2])
+    assert metric.compute().item() == pytest.approx(1 / 5)
+    metric.update(as_logits(PREDS[2:]), TARGETS[2:])  # logits are argmax-ed
+    assert metric.confmat.tolist() == CONFMAT_ALL
+    assert metric.compute().item() == pytest.approx(3 / 8)
+
+
+def test_bev_iou_state_sums_like_ddp():
+    # merge_state applies the states' dist_reduce_fx, as the sync across processes does.
+    rank0, rank1 = MovingIoU(skip_empty_frames=True), MovingIoU(skip_empty_frames=True)
+    rank0.update(PREDS[:1], TARGETS[:1])
+    rank1.update(PREDS[1:], TARGETS[1:])
+    rank0.merge_state(rank1)
+    assert rank0.confmat.tolist() == CONFMAT_SKIP
+    assert rank0._reductions["confmat"] is not None
+
+
+def test_bev_iou_zero_when_nothing_moving_anywhere():
+    metric = MovingIoU()
+    metric.update(torch.zeros(1, 2, 3, dtype=torch.bool), torch.tensor([[[0, 0, IGN], [0, 0, 0]]]))
+    assert metric.compute().item() == 0.0
+
+
+def test_bev_iou_rejects_bad_labels_and_shapes():
+    metric = MovingIoU()
+    with pytest.raises(ValueError, match="labels"):
+        metric.update(PREDS[:1], torch.full((1, 2, 3), 7))
+    with pytest.raises(ValueError, match="expected"):
+        metric.update(PREDS[:1], TARGETS[:1, :, :2])
+
+
+# --- point metrics -----------------------------------------------------------------------------
+# Sample 0 predicts frame A's mask (flat 1 0 1 / 0 1 0); sample 1 predicts all static.
+POINT_CELLS = [
+    torch.tensor([0, 0, 1, 2, 4, 5, -1, -1, 3]),
+    torch.tensor([0, 5]),
+]
+POINT_MOTION = [
+    torch.tensor([1, 0, 1, IGN, 1, 0, 1, 0, 0], dtype=torch.uint8),
+    torch.tensor([1, 0], dtype=torch.uint8),
+]
+POINT_PREDS = torch.stack([PREDS[0], torch.zeros(2, 3, dtype=torch.bool)])
+# Sample 0 (gt, pred): TP, FP, FN, ignored, TP, TN, FN (outside), TN (outside), TN.
+# Sample 1: FN, TN.   All: TP 2, FP 1, FN 3, TN 4 -> 2/6.   In grid: TP 2, FP 1, FN 2, TN 3 -> 2/5.
+
+
+def test_points_from_cells_outside_is_static():
+    moving = torch.tensor([[True, False, True], [False, True, False]])
+    cells = torch.tensor([0, 1, 2, 4, -1, 5, 0])
+    assert points_from_cells(moving, cells).tolist() == [1, 0, 1, 1, 0, 0, 1]
+    assert points_from_cells(moving, torch.zeros(0, dtype=torch.long)).shape == (0,)
+    with pytest.raises(ValueError, match="cell indices"):
+        points_from_cells(moving, torch.tensor([6]))
+
+
+def test_point_iou_counts_outside_points_static():
+    metric = PointMovingIoU()
+    metric.update(POINT_PREDS, POINT_CELLS, POINT_MOTION)
+    assert metric.confmat.tolist() == [[4, 1], [3, 2]]
+    assert metric.compute().item() == pytest.approx(2 / 6)
+
+
+def test_point_iou_in_grid_only_drops_outside_points():
+    metric = PointMovingIoU(in_grid_only=True)
+    metric.update(as_logits(POINT_PREDS), POINT_CELLS, POINT_MOTION)
+    assert metric.confmat.tolist() == [[3, 1], [2, 2]]
+    assert metric.compute().item() == pytest.approx(2 / 5)
+
+
+def test_point_iou_merges_updates_and_skips_samples_without_labels():
+    metric = PointMovingIoU()
+    metric.update(POINT_PREDS[:1], POINT_CELLS[:1], POINT_MOTION[:1])  # TP 2 FP 1 FN 2 TN 3
+    assert metric.compute().item() == pytest.approx(2 / 5)
+    metric.update(POINT_PREDS, [POINT_CELLS[1], POINT_CELLS[1]], [None, POINT_MOTION[1]])
+    assert metric.confmat.tolist() == [[4, 1], [3, 2]]
+
+
+# --- task --------------------------------------------------------------------------------------
+
+
+def test_build_targets_none_without_motion_labels_and_no_metric_update():
+    task = MotionSegTask(StandInHead())
+    batch = make_batch(labels=False)
+    assert task.build_targets(batch) is None
+    outputs = task(None, batch)
+    task.update_metrics("val", outputs, None)
+    assert task.metrics["val"]["bev_iou"].confmat.sum() == 0
+
+
+def test_build_targets_keeps_batch_and_carries_points():
+    task = MotionSegTask(StandInHead())
+    batch = make_batch()
+    batch["point_cells"], batch["point_motion"] = POINT_CELLS, POINT_MOTION
+    targets = task.build_targets(batch)
+    assert targets is not None
+    assert targets["motion"].dtype == torch.int64 and batch["motion"].dtype == torch.uint8
+    assert targets["point_cells"] is POINT_CELLS
+    with pytest.raises(ValueError, match="do not match"):
+        task.build_targets({"bev": batch["bev"], "motion": batch["motion"][:, :8]})
+
+
+def test_forward_shapes_and_every_parameter_gets_a_gradient():
+    task = MotionSegTask(
+        StandInHead(), losses={"ce": WeightedCrossEntropy(), "lovasz": LovaszSoftmax()}
+    )
+    batch = make_batch(h=32, w=64)
+    outputs = task(None, batch)
+    assert outputs["logits"].shape == (2, 2, 32, 64)
+    losses = task.loss(outputs, task.build_targets(batch))
+    sum(losses.values()).backward()
+    for name, p in task.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        assert p.grad.abs().sum() > 0, name
+
+
+def test_loss_keys_and_term_weights():
+    head = StandInHead()
+    task = MotionSegTask(
+        head,
+        losses={"ce": WeightedCrossEntropy(class_weights=[1.0, 2.0]), "lovasz": LovaszSoftmax()},
+        loss_weights={"lovasz": 0.5},
+    )
+    assert task.loss_weights == {"ce": 1.0, "lovasz": 0.5}
+    batch = make_batch()
+    outputs = task(None, batch)
+    targets = task.build_targets(batch)
+    losses = task.loss(outputs, targets)
+    assert set(losses) == {"loss_ce", "loss_lovasz"}
+    logits, target = outputs["logits"], targets["motion"]
+    lovasz = LovaszSoftmax()(logits, target)
+    ce = WeightedCrossEntropy(class_weights=[1.0, 2.0])(logits, target)
+    assert losses["loss_lovasz"].item() == pytest.approx(0.5 * lovasz.item(), rel=1e-6)
+    assert losses["loss_ce"].item() == pytest.approx(ce.item(), rel=1e-6)
+
+
+def test_default_loss_is_weighted_ce_and_unknown_weight_names_raise():
+    task = MotionSegTask(StandInHead())
+    assert list(task.losses) == ["ce"] and isinstance(task.losses["ce"], WeightedCrossEntropy)
+    with pytest.raises(ValueError, match="lovasz"):
+        MotionSegTask(StandInHead(), loss_weights={"lovasz": 1.0})
+
+
+def test_set_class_frequencies_reaches_weighted_losses_only():
+    task = MotionSegTask(
+        StandInHead(),
+        losses={
+            "ce": WeightedCrossEntropy(weighting="log"),
+            "ce_fixed": WeightedCrossEntropy(class_weights=[1.0, 9.0]),
+            "lovasz": LovaszSoftmax(),
+        },
+    )
+    task.set_class_frequencies([0.98, 0.02])
+    assert task.losses["ce"].weight.tolist() == pytest.approx(
+        [1 / math.log(2.00), 1 / math.log(1.04)], rel=1e-6
+    )
+    assert task.losses["ce_fixed"].weight.tolist() == [1.0, 9.0]
+
+
+def test_use_backbone_encoder_passes_enc1_to_enc3():
+    head = StandInHead()
+    task = MotionSegTask(head, use_backbone_encoder=True)
+    batch = make_batch()
+    feats = {k: torch.zeros(1) for k in ("stem", "enc1", "enc2", "enc3", "enc4", "out")}
+    task(feats, batch)
+    assert head.seen_features is not None and set(head.seen_features) == {"enc1", "enc2", "enc3"}
+    with pytest.raises(ValueError, match="enc1"):
+        task(None, batch)
+    MotionSegTask(head)(feats, batch)
+    assert head.seen_features is None
+
+
+def test_decode_argmax_and_moving_probability():
+    logits = torch.tensor([[[[0.0, 2.0, 0.0]], [[math.log(3.0), 0.0, 0.0]]]])  # (1, 2, 1, 3)
+    out = MotionSegTask(StandInHead()).decode({"logits": logits})
+    assert out["moving"].dtype == torch.bool and out["moving"].tolist() == [[[True, False, False]]]
+    assert out["prob"].shape == (1, 1, 3)
+    expected = [0.75, 1 / (1 + math.exp(2.0)), 0.5]
+    assert out["prob"].flatten().tolist() == pytest.approx(expected, rel=1e-6)
+
+
+def test_metric_collections_per_stage_and_logged_names():
+    task = MotionSegTask(StandInHead())
+    assert list(task.metrics) == ["train", "val", "test"] and "train" in task.metrics
+    names = {"bev_iou", "bev_iou_skip_empty", "point_iou", "point_iou_in_grid"}
+    for stage in ("train", "val", "test"):
+        assert set(task.metrics[stage].keys()) == names
+    assert task.metrics["train"]["bev_iou"] is not task.metrics["val"]["bev_iou"]
+
+
+def test_update_metrics_through_the_task():
+    task = MotionSegTask(StandInHead())
+    # Two calls, as two validation steps; the second carries points.
+    for sl, points in ((slice(0, 2), False), (slice(2, 3), True)):
+        targets: dict[str, Any] = {"motion": TARGETS[sl]}
+        if points:
+            targets["point_cells"], targets["point_motion"] = POINT_CELLS[:1], POINT_MOTION[:1]
+        task.update_metrics("val", {"logits": as_logits(PREDS[sl])}, targets)
+    result = task.metrics["val"].compute()
+    assert result["bev_iou"].item() == pytest.approx(3 / 8)
+    assert result["bev_iou_skip_empty"].item() == pytest.approx(3 / 6)
+    # Frame C's mask (flat 1 0 0 / 1 0 0) against sample 0's points, (gt, pred):
+    # TP, FP, FN, ignored, FN, TN, FN (outside), TN (outside), FP -> TP 1, FP 2, FN 3 -> 1/6;
+    # in the grid only TP 1, FP 2, FN 2 -> 1/5.
+    assert result["point_iou"].item() == pytest.approx(1 / 6)
+    assert result["point_iou_in_grid"].item() == pytest.approx(1 / 5)
+    assert task.metrics["train"]["bev_iou"].confmat.sum() == 0
+
+
+def test_skip_variant_stays_separate_when_first_batch_has_moving_everywhere():
+    # After frames A and C both variants hold the same matrix; torchmetrics compute groups
+    # would merge them here and the skip variant would then count frame B.
+    task = MotionSegTask(StandInHead())
+    for idx in ([0, 2], [1]):
+        task.update_metrics("test", {"logits": as_logits(PREDS[idx])}, {"motion": TARGETS[idx]})
+    metrics = task.metrics["test"]
+    assert metrics["bev_iou"].confmat.tolist() == CONFMAT_ALL
+    assert metrics["bev_iou_skip_empty"].confmat.tolist() == CONFMAT_SKIP
+
+
+def test_cell_frequencies_count_labelled_cells_only():
+    maps = [
+        np.array([[0, 0, 1], [IGN, 0, 0]], dtype=np.uint8),  # 4 static, 1 moving
+        torch.tensor([[IGN, IGN], [1, 0]]),  # 1 static, 1 moving
+    ]
+    assert cell_frequencies(maps) == pytest.approx([5 / 7, 2 / 7])
+    with pytest.raises(ValueError, match="no labelled"):
+        cell_frequencies([np.full((2, 2), IGN)])
+    with pytest.raises(ValueError, match="cell labels"):
+        cell_frequencies([np.array([[0, 3]])])
+
+
+def test_importing_tasks_package_does_not_load_torchmetrics():
+    code = "import sys, bevmtl.tasks; sys.exit('torchmetrics' in sys.modules)"
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+
+
+# --- overfitting -------------------------------------------------------------------------------
+
+
+def synthetic_moving_blob(h: int = 32, w: int = 48) -> dict:
+    """One frame stack (T = 3) of static clutter and one 6 x 6 blob moving 6 cells per frame.
+
+    Channels (height, intensity, density) take the cell maximum of clutter and blob, so a blob
+    cell over clutter still differs from the past frames.
+    """
+    g = torch.Generator().manual_seed(1)
+    clutter = (torch.rand(h, w, generator=g) < 0.35).float()
+    clutter_h = clutter * (0.1 + 0.3 * torch.rand(h, w, generator=g))
+    clutter_i = clutter * (0.1 + 0.3 * torch.rand(h, w, generator=g))
+    bev = torch.zeros(1, 3, 3, h, w)
+    motion = torch.full((1, h, w), IGN, dtype=torch.uint8)
+    motion[0][clutter > 0] = 0
+    for k in range(3):
+        blob = torch.zeros(h, w)
+        r0, c0 = 12, 30 - 6 * k  # frame t (k = 0) holds the blob furthest along y
+        blob[r0 : r0 + 6, c0 : c0 + 6] = 1.0
+        bev[0, k, 0] = torch.maximum(clutter_h, 0.8 * blob)
+        bev[0, k, 1] = torch.maximum(clutter_i, 0.9 * blob)
+        bev[0, k, 2] = torch.maximum(clutter, blob)
+        if k == 0:
+            motion[0][blob > 0] = 1
+    return {"bev": bev, "motion": motion}
+
+
+def test_overfits_one_synthetic_batch():
+    torch.manual_seed(0)
+    batch = synthetic_moving_blob()
+    task = MotionSegTask(
+        StandInHead(hidden=16),
+        losses={"ce": WeightedCrossEntropy(), "lovasz": LovaszSoftmax()},
+    )
+    task.set_class_frequencies(cell_frequencies(batch["motion"]))
+    opt = torch.optim.Adam(task.parameters(), lr=1e-2)
+    targets = task.build_targets(batch)
+    assert targets is not None
+    for _ in range(100):
+        opt.zero_grad()
+        loss = sum(task.loss(task(None, batch), targets).values())
+        loss.backward()
+        opt.step()
+    task.update_metrics("train", task(None, batch), targets)
+    assert task.metrics["train"]["bev_iou"].compute().item() >= 0.95

@@ -1,0 +1,222 @@
+"""The training system end to end on a tiny synthetic dataset, through Hydra's compose API."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+from hydra.core.global_hydra import GlobalHydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, open_dict
+
+from bevmtl.data.datamodule import BEVDataModule, collate_windows
+from bevmtl.data.semantickitti import DataError, SemanticKITTISequence
+from bevmtl.data.synth import SynthConfig, generate_dataset
+
+TINY = [
+    "data.splits={train:['00'],val:['01'],test:['01']}",
+    "data.grid.x_range=[0.0,12.8]",
+    "data.grid.y_range=[-6.4,6.4]",
+    "data.grid.resolution=0.2",
+    "data.min_moving_points=0",
+    "data.batch_size=2",
+    "tasks.motion.head.encoder_widths=[8,8,16]",
+    "tasks.motion.head.joint_widths=[16,16,16,16]",
+    "trainer.max_epochs=1",
+    "trainer.limit_train_batches=2",
+    "trainer.limit_val_batches=2",
+    "trainer.limit_test_batches=2",
+    "logger=none",
+]
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("synth")
+    cfg = SynthConfig(num_sequences=2, num_frames=6, num_azimuth=600, quiet_stretches=0, seed=3)
+    generate_dataset(root, cfg)
+    return root
+
+
+def _tiny_datamodule(root: Path) -> BEVDataModule:
+    from bevmtl.geometry import BEVGrid
+
+    return BEVDataModule(
+        str(root),
+        splits={"train": ["00"], "val": ["01"]},
+        test_split="val",
+        grid=BEVGrid(x_range=(0, 12.8), y_range=(-6.4, 6.4), resolution=0.2),
+        min_moving_points=0,
+    )
+
+
+def _compose(name: str, overrides: list[str], out: Path) -> DictConfig:
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
+        cfg = compose(name, overrides=overrides, return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    with open_dict(cfg):
+        cfg.paths.output_dir = str(out)
+    return cfg
+
+
+def _train_cfg(root: Path, out: Path, *extra: str) -> DictConfig:
+    return _compose("train", [f"data.root={root}", *TINY, *extra], out)
+
+
+def test_every_experiment_composes(tiny_root: Path, tmp_path: Path) -> None:
+    import bevmtl.conf
+
+    for p in sorted((Path(bevmtl.conf.__file__).parent / "experiment").glob("*.yaml")):
+        cfg = _compose("train", [f"experiment={p.stem}", f"data.root={tiny_root}"], tmp_path)
+        assert cfg.model.tasks, p.name
+
+
+def test_datamodule_samples_and_collate(tiny_root: Path) -> None:
+
+    dm = _tiny_datamodule(tiny_root)
+    dm.setup("fit")
+    sample = dm.datasets["train"][2]
+    assert sample["bev"].shape == (3, 3, 64, 64)
+    assert sample["motion"].dtype == torch.int64 and sample["motion"].shape == (64, 64)
+    n = len(SemanticKITTISequence(tiny_root / "sequences" / "00").scan(2))
+    assert sample["point_cells"].shape == (n,) and sample["point_motion"].shape == (n,)
+    assert sample["meta"] == {"sequence": "00", "frame": 2, "padded": [False] * 3, "num_points": n}
+    unlabelled = {k: v for k, v in sample.items() if k not in ("motion", "point_motion")}
+    batch = collate_windows([sample, unlabelled])
+    assert batch["bev"].shape == (2, 3, 3, 64, 64)
+    assert batch["has_motion"].tolist() == [True, False]
+    assert (batch["motion"][1] == 255).all()
+    assert len(batch["point_cells"]) == 2
+    freqs = dm.class_frequencies()
+    assert sum(freqs) == pytest.approx(1.0) and 0 < freqs[1] < 0.5
+
+
+def test_frame_filter_and_bad_root(tiny_root: Path, tmp_path: Path) -> None:
+    dm = BEVDataModule(
+        str(tiny_root),
+        splits={"train": ["00"], "val": ["01"]},
+        test_split="val",
+        min_moving_points=10**9,
+    )
+    with pytest.raises(DataError, match="min_moving_points"):
+        dm.setup("fit")
+    empty = BEVDataModule(str(tmp_path), splits={"train": ["00"], "val": ["00"]}, test_split="val")
+    with pytest.raises(DataError, match="no 'sequences' folder"):
+        empty.setup("fit")
+    with pytest.raises(ValueError, match="num_frames"):
+        BEVDataModule(str(tiny_root), num_frames=0)
+    from bevmtl.geometry import BEVGrid, GridError
+
+    with pytest.raises(GridError, match="stride 32"):
+        BEVDataModule(str(tiny_root), grid=BEVGrid(x_range=(0, 10), resolution=0.1))
+
+
+def test_fast_dev_run_through_hydra(tiny_root: Path, tmp_path: Path) -> None:
+    from bevmtl.cli.train import train
+
+    cfg = _train_cfg(tiny_root, tmp_path, "trainer.fast_dev_run=true")
+    metrics = train(cfg)
+    assert torch.isfinite(torch.tensor(metrics["train/loss_epoch"]))
+
+
+def test_train_eval_resume_and_weights_only(tiny_root: Path, tmp_path: Path) -> None:
+    from bevmtl.cli.eval import evaluate
+    from bevmtl.cli.train import train
+
+    out = tmp_path / "run"
+    full = (
+        "test_after_fit=false",
+        "trainer.limit_train_batches=null",
+        "trainer.limit_val_batches=null",
+    )
+    metrics = train(_train_cfg(tiny_root, out, *full, "trainer.max_epochs=4"))
+    ckpt = out / "checkpoints" / "last.ckpt"
+    assert ckpt.exists()
+    raw = torch.load(ckpt, map_location="cpu", weights_only=True)  # no OmegaConf objects inside
+    assert raw["hyper_parameters"]["config"]["data"]["num_frames"] == 3
+    step = raw["global_step"]
+    assert step == 4 * 3  # 6 training windows in batches of 2, 4 epochs
+
+    # Evaluating the last checkpoint on the validation split reproduces the last epoch's figures
+    # (the loss is continuous, so agreement to 1e-5 means the same weights, data and metric).
+    ev = _compose(
+        "eval",
+        [f"data.root={tiny_root}", *TINY[:6], f"ckpt_path={ckpt}", "split=val"],
+        tmp_path / "eval",
+    )
+    scores = evaluate(ev)
+    assert scores["val/motion/loss"] == pytest.approx(metrics["val/motion/loss"], rel=1e-5)
+    assert scores["val/motion/bev_iou"] == pytest.approx(metrics["val/motion/bev_iou"], abs=1e-6)
+    assert Path(metrics["best_model_path"]).exists()
+    preds = sorted(
+        (tmp_path / "eval" / "predictions" / "sequences" / "01" / "predictions").glob("*.label")
+    )
+    assert [p.stem for p in preds] == [f"{i:06d}" for i in range(6)]  # every window of seq 01
+    assert json.loads((tmp_path / "eval" / "metrics.json").read_text())
+
+    # resume continues from the checkpoint's step
+    out2 = tmp_path / "resumed"
+    train(_train_cfg(tiny_root, out2, *full, "trainer.max_epochs=5", f"ckpt_path={ckpt}"))
+    resumed = torch.load(out2 / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert resumed["global_step"] == step + 3  # one more epoch, not five
+    assert resumed["epoch"] == 4
+
+
+def test_eval_rejects_another_architecture(tiny_root: Path, tmp_path: Path) -> None:
+    from bevmtl.cli.eval import CheckpointError, evaluate
+
+    ckpt = tmp_path / "other.ckpt"
+    torch.save(
+        {
+            "state_dict": {"model.x": torch.zeros(1)},
+            "hyper_parameters": {"config": {"model": {"_target_": "torch.nn.Identity"}}},
+        },
+        ckpt,
+    )
+    ev = _compose("eval", [f"data.root={tiny_root}", *TINY[:6], f"ckpt_path={ckpt}"], tmp_path)
+    with pytest.raises(CheckpointError, match="do not fit"):
+        evaluate(ev)
+    ev = _compose(
+        "eval", [f"data.root={tiny_root}", *TINY[:6], f"ckpt_path={tmp_path / 'no.ckpt'}"], tmp_path
+    )
+    with pytest.raises(CheckpointError, match="file not found"):
+        evaluate(ev)
+
+
+def test_unknown_task_and_experiment_names(tmp_path: Path) -> None:
+    from hydra.errors import MissingConfigException
+
+    with pytest.raises(MissingConfigException, match="task"):
+        _compose("train", ["task=[nosuchtask]"], tmp_path)
+    with pytest.raises(MissingConfigException, match="experiment"):
+        _compose("train", ["experiment=nosuch"], tmp_path)
+
+
+def test_limoseg_overfits_one_synthetic_batch(tiny_root: Path) -> None:
+    """The real head and task learn one batch of real synthetic windows to IoU >= 0.95."""
+    from bevmtl.heads import MotionSegHead
+    from bevmtl.tasks import MotionSegTask
+
+    torch.manual_seed(0)
+    dm = _tiny_datamodule(tiny_root)
+    dm.setup("fit")
+    ds = dm.datasets["train"]
+    batch = collate_windows([ds[i] for i in (2, 3)])
+    assert (batch["motion"] == 1).sum() > 0, "the fixture must contain moving cells"
+    task = MotionSegTask(MotionSegHead(encoder_widths=(8, 8, 16), joint_widths=(16, 16, 16, 16)))
+    task.set_class_frequencies(dm.class_frequencies())
+    opt = torch.optim.AdamW(task.parameters(), lr=5e-3)
+    targets = task.build_targets(batch)
+    for _ in range(150):
+        loss = sum(task.loss(task(None, batch), targets).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    task.eval()
+    with torch.no_grad():
+        task.update_metrics("val", task(None, batch), targets)
+    assert float(task.metrics["val"]["bev_iou"].compute()) >= 0.95
