@@ -16,7 +16,7 @@ import numpy.typing as npt
 from bevmtl.data.labels import IGNORE, MOVING, STATIC
 from bevmtl.fileio import atomic_path
 
-__all__ = ["MASK_COLOURS", "frames_rgb", "mask_rgb", "save_png", "to_image"]
+__all__ = ["MASK_COLOURS", "frames_rgb", "mask_rgb", "save_png", "to_image", "upscale"]
 
 #: RGB of cell labels in mask pictures.
 MASK_COLOURS: dict[int, tuple[int, int, int]] = {
@@ -62,6 +62,13 @@ def mask_rgb(labels: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
     for value, colour in MASK_COLOURS.items():
         out[labels == value] = colour
     return to_image(out)
+
+
+def upscale(image: npt.NDArray[np.uint8], min_height: int = 480) -> npt.NDArray[np.uint8]:
+    """Nearest-neighbour enlargement by an integer factor so the image is >= ``min_height`` rows
+    (one grid cell stays one uniform square)."""
+    factor = max(1, -(-min_height // image.shape[0]))
+    return np.repeat(np.repeat(image, factor, axis=0), factor, axis=1)
 
 
 def save_png(path: str | os.PathLike[str], image: npt.NDArray[np.uint8]) -> Path:

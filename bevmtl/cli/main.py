@@ -29,7 +29,7 @@ from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig
 
 from bevmtl.config import register_resolvers
-from bevmtl.viz import frames_rgb, mask_rgb, save_png
+from bevmtl.viz import frames_rgb, mask_rgb, save_png, upscale
 
 log = logging.getLogger("bevmtl.main")
 
@@ -60,10 +60,10 @@ def _pictures(evaluated: dict[str, Any], out: Path, count: int) -> list[Path]:
         pred = logits.argmax(0).numpy().astype(np.uint8)
         truth = sample["motion"].numpy().astype(np.uint8)
         pred[truth == 255] = 255  # draw predictions only where there is something to predict
-        gap = np.full((truth.shape[0], 6, 3), 255, dtype=np.uint8)
-        image = np.concatenate(
-            [frames_rgb(sample["bev"].numpy()), gap, mask_rgb(truth), gap, mask_rgb(pred)], axis=1
-        )
+        panels = [frames_rgb(sample["bev"].numpy()), mask_rgb(truth), mask_rgb(pred)]
+        panels = [upscale(p) for p in panels]
+        gap = np.full((panels[0].shape[0], 8, 3), 255, dtype=np.uint8)
+        image = np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)
         meta = sample["meta"]
         written.append(save_png(out / f"bev_{meta['sequence']}_{meta['frame']:06d}.png", image))
     return written

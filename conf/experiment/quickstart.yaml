@@ -1,10 +1,17 @@
 # @package _global_
 # The main job (python3 dev.py run): LiMoSeg on the synthetic default, sized to train on a
-# 2-core CPU in a few minutes. Smaller than the paper's setup in two ways, both on purpose:
-# a 25.6 m x 16 m grid (256 x 160 cells at 0.1 m, in front of the car) and narrower layers.
+# 2-core CPU in about five minutes. It differs from the paper's setup (experiment=limoseg) on
+# purpose:
+# - a 25.6 m x 19.2 m grid in front of the car at 0.2 m (128 x 96 cells), not 48 m x 32 m at
+#   0.1 m (480 x 320): 12x fewer cells;
+# - no frame filter (min_moving_points=0): in the synthetic quiet stretches all traffic stops
+#   at once, and filtering those windows out hides every car standing in a driving lane from
+#   training, after which the network calls such cars moving;
+# - Lovasz-softmax added to the weighted cross-entropy.
 defaults:
   - override /data: synthetic
   - override /task: [motion]
+  - override /loss@tasks.motion.losses: wce_lovasz
   - override /backbone: none
   - _self_
 
@@ -12,9 +19,11 @@ task_name: quickstart
 data:
   grid:
     x_range: [0.0, 25.6]
-    y_range: [-8.0, 8.0]
+    y_range: [-9.6, 9.6]
+    resolution: 0.2
+  min_moving_points: 0
   batch_size: 4
   cache: true
 trainer:
-  max_epochs: 12
+  max_epochs: 15
   log_every_n_steps: 10
