@@ -1,0 +1,396 @@
+"""Datasets of preprocessed windows, the collate function and the LightningDataModule.
+
+A sample is a plain dict (DESIGN.md §3):
+
+* ``bev``: ``(T, C, H, W) float32`` frames ``[t, t-1, ...]``, past frames compensated into t;
+* ``motion``: ``(H, W) int64`` cell labels 0/1/255 (only when the sequence has labels);
+* ``point_cells``: ``(N,) int64`` cell of each point of frame t, ``-1`` outside the grid;
+* ``point_motion``: ``(N,) uint8`` per-point class 0/1/255 (only with labels);
+* ``meta``: ``{"sequence", "frame", "padded", "num_points"}``.
+
+The training split keeps only windows whose frame t has at least ``min_moving_points`` moving
+points (the paper's frame filter). The per-frame moving-point counts and the training split's BEV
+class frequencies are computed once and cached beside the data (``<root>/.bevmtl_cache/``) under
+a fingerprint of the files, the label mapping and the grid, so a later run reuses them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from bevmtl.data.bev import DEFAULT_CHANNELS, BEVEncoder, LabelRule
+from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
+from bevmtl.data.semantickitti import (
+    SPLITS,
+    DataError,
+    SemanticKITTIIndex,
+    Window,
+    read_label,
+)
+from bevmtl.fileio import atomic_path, atomic_write_text
+from bevmtl.geometry import BEVGrid
+
+__all__ = ["BEVDataModule", "WindowDataset", "collate_windows"]
+
+log = logging.getLogger(__name__)
+
+Transform = Callable[[Window], Window]
+
+
+def _fingerprint(*parts: object) -> str:
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(json.dumps(p, sort_keys=True, default=str).encode())
+    return h.hexdigest()[:16]
+
+
+class WindowDataset(Dataset[dict[str, Any]]):
+    """Windows of a split as samples (see the module docstring).
+
+    Args:
+        index: the windows (``SemanticKITTIIndex``).
+        encoder: rasteriser (grid, channels, label rule).
+        label_map: raw id -> motion class.
+        items: optional subset of ``index.items`` positions (the frame filter's survivors).
+        augment: optional transform applied to the window before rasterisation.
+        cache_dir: optional folder for preprocessed samples (``.npz``, written atomically);
+            only used without augmentation.
+    """
+
+    def __init__(
+        self,
+        index: SemanticKITTIIndex,
+        encoder: BEVEncoder,
+        label_map: MotionLabelMap,
+        items: Sequence[int] | None = None,
+        augment: Transform | None = None,
+        cache_dir: str | os.PathLike[str] | None = None,
+    ) -> None:
+        self.index = index
+        self.encoder = encoder
+        self.label_map = label_map
+        self.items = list(range(len(index))) if items is None else list(items)
+        self.augment = augment
+        self.cache_dir = Path(cache_dir) if cache_dir is not None and augment is None else None
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def _cache_path(self, k: int) -> Path | None:
+        if self.cache_dir is None:
+            return None
+        seq, t = self.index.items[k]
+        return self.cache_dir / seq / f"{self.index.sequences[seq].frame_ids[t]:06d}.npz"
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        k = self.items[i]
+        seq, t = self.index.items[k]
+        path = self._cache_path(k)
+        if path is not None and path.exists():
+            with np.load(path) as z:
+                arrays = {key: z[key] for key in z.files}
+        else:
+            window = self.index[k]
+            if self.augment is not None:
+                window = self.augment(window)
+            enc = self.encoder.encode_window(window, self.label_map)
+            arrays = {"bev": enc.bev, "point_cells": enc.cells, "padded": np.array(enc.padded)}
+            if enc.motion is not None and enc.point_motion is not None:
+                arrays["motion"] = enc.motion
+                arrays["point_motion"] = enc.point_motion
+            if path is not None:
+                with atomic_path(path, suffix=".npz") as tmp:
+                    np.savez(tmp, **arrays)
+        sample: dict[str, Any] = {
+            "bev": torch.from_numpy(arrays["bev"]),
+            "point_cells": torch.from_numpy(arrays["point_cells"]),
+            "meta": {
+                "sequence": seq,
+                "frame": int(self.index.sequences[seq].frame_ids[t]),
+                "padded": [bool(p) for p in arrays["padded"]],
+                "num_points": len(arrays["point_cells"]),
+            },
+        }
+        if "motion" in arrays:
+            sample["motion"] = torch.from_numpy(arrays["motion"].astype(np.int64))
+            sample["point_motion"] = torch.from_numpy(arrays["point_motion"])
+        return sample
+
+
+def collate_windows(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Stack samples into a batch dict; per-point arrays stay lists (their lengths differ).
+
+    Samples without motion labels get an all-ignore (255) label map, and ``has_motion (B,)``
+    says which samples carry labels, so mixed batches work. ``motion`` is absent when no sample
+    has labels.
+    """
+    if not samples:
+        raise ValueError("cannot collate an empty list of samples")
+    batch: dict[str, Any] = {
+        "bev": torch.stack([s["bev"] for s in samples]),
+        "point_cells": [s["point_cells"] for s in samples],
+        "meta": [s["meta"] for s in samples],
+    }
+    has = torch.tensor(["motion" in s for s in samples])
+    if has.any():
+        shape = samples[int(torch.nonzero(has)[0])]["motion"].shape
+        batch["motion"] = torch.stack(
+            [s["motion"] if "motion" in s else torch.full(shape, IGNORE) for s in samples]
+        )
+        batch["point_motion"] = [
+            s.get("point_motion", torch.full((len(s["point_cells"]),), IGNORE, dtype=torch.uint8))
+            for s in samples
+        ]
+        batch["has_motion"] = has
+    return batch
+
+
+class BEVDataModule(pl.LightningDataModule):
+    """SemanticKITTI-layout data (a real root or the built-in synthetic default) as batches.
+
+    Args:
+        root: dataset root holding ``sequences/NN``. With ``synthetic`` set and the root absent
+            (or empty), the synthetic default is generated there first.
+        synthetic: keyword arguments of ``bevmtl.data.synth.SynthConfig`` for that generation,
+            or ``None`` for real data.
+        splits: split name -> sequence names (official ``SPLITS`` by default).
+        train_split / val_split / test_split: which split each stage uses.
+        num_frames: window length T.
+        grid: the BEV grid (``BEVGrid``); ``stride`` the network's total stride to check.
+        channels / label_rule: see ``BEVEncoder``.
+        learning_map: optional official learning-map YAML replacing the default label mapping.
+        min_moving_points: the frame filter on the training split (0 keeps every window).
+        poses_file: poses file name inside each sequence.
+        batch_size, num_workers, pin_memory: DataLoader settings.
+        cache: write and reuse preprocessed samples under ``<root>/.bevmtl_cache``.
+        augment: optional window transform for the training split.
+        class_frequencies: explicit ``[f_static, f_moving]`` instead of measuring them.
+        cache_dir: where the caches go (default ``<root>/.bevmtl_cache``; set it for read-only
+            data).
+    """
+
+    def __init__(
+        self,
+        root: str,
+        synthetic: dict[str, Any] | None = None,
+        splits: Mapping[str, Iterable[str | int]] | None = None,
+        train_split: str = "train",
+        val_split: str = "val",
+        test_split: str = "val",
+        num_frames: int = 3,
+        grid: BEVGrid | None = None,
+        stride: int = 32,
+        channels: Sequence[str] = DEFAULT_CHANNELS,
+        label_rule: LabelRule = "any",
+        learning_map: str | None = None,
+        min_moving_points: int = 20,
+        poses_file: str = "poses.txt",
+        batch_size: int = 4,
+        num_workers: int = 0,
+        pin_memory: bool = False,
+        cache: bool = False,
+        augment: Transform | None = None,
+        class_frequencies: Sequence[float] | None = None,
+        cache_dir: str | None = None,
+    ) -> None:
+        super().__init__()
+        if num_frames < 1:
+            raise ValueError(f"data.num_frames must be >= 1, got {num_frames}")
+        if min_moving_points < 0:
+            raise ValueError(f"data.min_moving_points must be >= 0, got {min_moving_points}")
+        self.root = Path(root)
+        self.synthetic = dict(synthetic) if synthetic is not None else None
+        self.splits = {k: [str(n) for n in v] for k, v in (splits or SPLITS).items()}
+        for name in (train_split, val_split, test_split):
+            if name not in self.splits:
+                raise ValueError(f"data split {name!r} is not one of {sorted(self.splits)}")
+        self.train_split, self.val_split, self.test_split = train_split, val_split, test_split
+        self.num_frames = num_frames
+        self.grid = grid or BEVGrid()
+        self.grid.check_stride(stride)
+        self.encoder = BEVEncoder(grid=self.grid, channels=channels, label_rule=label_rule)
+        self.label_map = (
+            MotionLabelMap.from_yaml(learning_map) if learning_map else MotionLabelMap.default()
+        )
+        self.min_moving_points = min_moving_points
+        self.poses_file = poses_file
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.pin_memory = pin_memory
+        self.cache = cache
+        self.augment = augment
+        self._frequencies = list(class_frequencies) if class_frequencies is not None else None
+        self.cache_dir = Path(cache_dir) if cache_dir else self.root / ".bevmtl_cache"
+        self.datasets: dict[str, WindowDataset] = {}
+
+    # ------------------------------------------------------------------ preparation
+
+    @property
+    def num_channels(self) -> int:
+        return self.encoder.num_channels
+
+    def prepare_data(self) -> None:
+        """Generate the synthetic default when it is asked for and not there yet (rank 0)."""
+        if self.synthetic is None or (self.root / "sequences").is_dir():
+            return
+        from bevmtl.data.synth import SynthConfig, generate_dataset
+
+        cfg = SynthConfig(**self.synthetic)
+        log.info("generating the synthetic default (%s) in %s", cfg, self.root)
+        generate_dataset(self.root, cfg)
+
+    def _index(self, split: str) -> SemanticKITTIIndex:
+        if not (self.root / "sequences").is_dir():
+            raise DataError(
+                f"data.root={self.root}: no 'sequences' folder (expected root/sequences/NN/...)"
+            )
+        return SemanticKITTIIndex(
+            self.root,
+            split=split,
+            num_frames=self.num_frames,
+            splits=self.splits,
+            poses_file=self.poses_file,
+        )
+
+    def _cache_root(self) -> Path:
+        return self.cache_dir
+
+    def _labels_fingerprint(self, index: SemanticKITTIIndex) -> str:
+        files = []
+        for name, seq in index.sequences.items():
+            for i in range(len(seq)):
+                p = seq.label_path(i)
+                st = p.stat() if p.exists() else None
+                files.append((name, p.name, st.st_size if st else -1, st.st_mtime_ns if st else -1))
+        table = hashlib.sha256(self.label_map.table.tobytes()).hexdigest()
+        return _fingerprint(files, table, self.grid.to_dict(), self.encoder.label_rule)
+
+    def moving_point_counts(self, index: SemanticKITTIIndex) -> list[int]:
+        """Moving points of frame t of every window of ``index`` (cached by fingerprint)."""
+        fp = self._labels_fingerprint(index)
+        path = self._cache_root() / f"moving_points_{fp}.json"
+        if path.exists():
+            return list(json.loads(path.read_text())["counts"])
+        counts = []
+        for name, t in index.items:
+            seq = index.sequences[name]
+            if not seq.has_labels:
+                counts.append(0)
+                continue
+            sem, _ = read_label(seq.label_path(t))
+            counts.append(int((self.label_map.motion(sem) == MOVING).sum()))
+        atomic_write_text(path, json.dumps({"counts": counts}))
+        return counts
+
+    def _train_items(self, index: SemanticKITTIIndex) -> list[int]:
+        if self.min_moving_points <= 0:
+            return list(range(len(index)))
+        counts = self.moving_point_counts(index)
+        kept = [k for k, c in enumerate(counts) if c >= self.min_moving_points]
+        log.info(
+            "frame filter: %d of %d training windows have >= %d moving points",
+            len(kept),
+            len(index),
+            self.min_moving_points,
+        )
+        if not kept:
+            raise DataError(
+                f"data.min_moving_points={self.min_moving_points}: no training window of "
+                f"{self.root} passes the frame filter"
+            )
+        return kept
+
+    def setup(self, stage: str | None = None) -> None:
+        if stage in (None, "fit") and "train" not in self.datasets:
+            idx = self._index(self.train_split)
+            self.datasets["train"] = self._dataset(idx, self._train_items(idx), self.augment)
+        if stage in (None, "fit", "validate") and "val" not in self.datasets:
+            self.datasets["val"] = self._dataset(self._index(self.val_split))
+        if stage in (None, "test", "predict") and "test" not in self.datasets:
+            self.datasets["test"] = self._dataset(self._index(self.test_split))
+
+    def _dataset(
+        self,
+        index: SemanticKITTIIndex,
+        items: Sequence[int] | None = None,
+        augment: Transform | None = None,
+    ) -> WindowDataset:
+        cache = None
+        if self.cache:
+            fp = _fingerprint(
+                self.grid.to_dict(),
+                list(self.encoder.channels),
+                self.encoder.label_rule,
+                self.num_frames,
+                self.poses_file,
+                hashlib.sha256(self.label_map.table.tobytes()).hexdigest(),
+            )
+            cache = self._cache_root() / f"bev_{fp}"
+        return WindowDataset(index, self.encoder, self.label_map, items, augment, cache)
+
+    # ------------------------------------------------------------------ class frequencies
+
+    def class_frequencies(self) -> list[float]:
+        """``[f_static, f_moving]`` of the (filtered) training split's BEV cell labels."""
+        if self._frequencies is not None:
+            return self._frequencies
+        self.setup("fit")
+        ds = self.datasets["train"]
+        fp = _fingerprint(self._labels_fingerprint(ds.index), ds.items, self.num_frames)
+        path = self._cache_root() / f"class_frequencies_{fp}.json"
+        if path.exists():
+            self._frequencies = list(json.loads(path.read_text())["frequencies"])
+            return self._frequencies
+        counts = np.zeros(2, dtype=np.int64)
+        for k in ds.items:
+            seq, t = ds.index.items[k]
+            frame = ds.index.sequences[seq].frame(t)
+            if frame.semantic is None:
+                continue
+            cells = self.encoder.cell_index(frame.points)
+            labels = self.encoder.encode_labels(cells, self.label_map.motion(frame.semantic))
+            counts += np.bincount(labels[labels != IGNORE].ravel(), minlength=2)[:2]
+        total = max(1, int(counts.sum()))
+        self._frequencies = [float(c) / total for c in counts]
+        atomic_write_text(
+            path, json.dumps({"frequencies": self._frequencies, "cells": counts.tolist()})
+        )
+        log.info("class frequencies (static, moving): %s", self._frequencies)
+        return self._frequencies
+
+    # ------------------------------------------------------------------ loaders
+
+    def _loader(self, name: str, shuffle: bool) -> DataLoader[dict[str, Any]]:
+        return DataLoader(
+            self.datasets[name],
+            batch_size=self.batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
+            collate_fn=collate_windows,
+            persistent_workers=self.num_workers > 0,
+            drop_last=False,
+        )
+
+    def train_dataloader(self) -> DataLoader[dict[str, Any]]:
+        return self._loader("train", shuffle=True)
+
+    def val_dataloader(self) -> DataLoader[dict[str, Any]]:
+        return self._loader("val", shuffle=False)
+
+    def test_dataloader(self) -> DataLoader[dict[str, Any]]:
+        return self._loader("test", shuffle=False)
+
+    def predict_dataloader(self) -> DataLoader[dict[str, Any]]:
+        return self._loader("test", shuffle=False)
