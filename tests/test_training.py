@@ -220,3 +220,24 @@ def test_limoseg_overfits_one_synthetic_batch(tiny_root: Path) -> None:
     with torch.no_grad():
         task.update_metrics("val", task(None, batch), targets)
     assert float(task.metrics["val"]["bev_iou"].compute()) >= 0.95
+
+
+def test_main_job_trains_evaluates_and_draws(tiny_root: Path, tmp_path: Path) -> None:
+    from matplotlib import image as mpimg
+
+    from bevmtl.cli.main import run
+
+    overrides = [
+        f"data.root={tiny_root}",
+        "data.splits={train:['00'],val:['01'],test:['01']}",
+        "trainer.max_epochs=1",
+        "trainer.limit_train_batches=2",
+        "logger=none",
+    ]
+    result = run(tmp_path / "main", overrides, pictures=1)
+    assert 0.0 <= result["metrics"]["val/motion/bev_iou"] <= 1.0
+    assert (tmp_path / "main" / "metrics.md").read_text().startswith("| metric | value |")
+    (picture,) = result["pictures"]
+    img = mpimg.imread(picture)
+    # three panels of the quickstart grid (128 x 96 cells at 0.2 m), enlarged 4x, 8 px gaps
+    assert img.shape[:2] == (4 * 128, 3 * 4 * 96 + 2 * 8)

@@ -83,13 +83,12 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     _check_data(ckpt_cfg, datamodule, cfg.ckpt_path)
     model = build(ckpt_cfg["model"])
     try:
-        missing = model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
+        model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
     except RuntimeError as err:
         first = str(err).splitlines()[1].strip() if "\n" in str(err) else str(err)
         raise CheckpointError(
             f"ckpt_path={cfg.ckpt_path}: weights do not fit the model in its config ({first})"
         ) from err
-    del missing
     module = BEVMTLModule(model, optimizer=torch.optim.SGD, run_config=ckpt_cfg)
     split = cfg.split
     if split not in datamodule.splits:

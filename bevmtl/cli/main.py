@@ -42,15 +42,9 @@ def _compose(name: str, overrides: list[str]) -> DictConfig:
         return compose(name, overrides=overrides)
 
 
-def _pictures(evaluated: dict[str, Any], out: Path, count: int) -> list[Path]:
+def _pictures(model: torch.nn.Module, dataset: Any, out: Path, count: int) -> list[Path]:
     """Fig.-1-style pictures of the validation windows with the most moving cells."""
-    from bevmtl.cli.eval import load_checkpoint
-    from bevmtl.config import build
-
-    cfg_dict, state = load_checkpoint(evaluated["ckpt"])
-    model = build(cfg_dict["model"]).eval()
-    model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
-    dataset = evaluated["datamodule"].datasets["test"]
+    model.eval()
     moving = [int((dataset[i]["motion"] == 1).sum()) for i in range(len(dataset))]
     written = []
     for i in sorted(np.argsort(moving)[::-1][:count].tolist()):
@@ -97,7 +91,8 @@ def run(out: Path, overrides: list[str], pictures: int = 3) -> dict[str, Any]:
     )
     holder: dict[str, Any] = {}
     metrics = evaluate(eval_cfg, keep=holder)
-    images = _pictures({"ckpt": best, **holder}, out, pictures) if pictures else []
+    dataset = holder["datamodule"].datasets["test"]
+    images = _pictures(holder["module"].model, dataset, out, pictures) if pictures else []
     return {
         "metrics": metrics,
         "train_seconds": t_train,
