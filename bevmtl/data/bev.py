@@ -160,15 +160,7 @@ class BEVEncoder:
                 compensated points.
             out: optional ``(C, H, W) float32`` buffer to write into (it is overwritten).
         """
-        shape = (self.num_channels, *self.grid.shape)
-        if out is None:
-            out = np.zeros(shape, dtype=np.float32)
-        elif out.shape != shape or out.dtype != np.float32:
-            raise ValueError(
-                f"out must be a float32 array of shape {shape}, got {out.dtype} {out.shape}"
-            )
-        else:
-            out.fill(0.0)
+        out = _zeroed(out, (self.num_channels, *self.grid.shape))
         return self._rasterise(points, transform, out)
 
     def _rasterise(
@@ -284,16 +276,7 @@ class BEVEncoder:
         Padded past frames (sequence start) reuse the raster of the scan they repeat.
         """
         pose_t = window.poses[0]
-        shape = (window.num_frames, self.num_channels, *self.grid.shape)
-        if out is None:
-            bev = np.zeros(shape, dtype=np.float32)
-        elif out.shape != shape or out.dtype != np.float32:
-            raise ValueError(
-                f"out must be a float32 array of shape {shape}, got {out.dtype} {out.shape}"
-            )
-        else:
-            bev = out
-            bev.fill(0.0)
+        bev = _zeroed(out, (window.num_frames, self.num_channels, *self.grid.shape))
         scans: dict[int, EncodedScan] = {}
         first: dict[int, int] = {}
         for k, frame in enumerate(window.frames):
@@ -313,6 +296,18 @@ class BEVEncoder:
             point_motion = (label_map or _DEFAULT_MAP).motion(sem)
             motion = self._cell_labels(current.cell, point_motion[current.sel])
         return EncodedWindow(bev, motion, current.cells, point_motion, window.padded)
+
+
+def _zeroed(out: npt.NDArray[np.float32] | None, shape: tuple[int, ...]) -> npt.NDArray[np.float32]:
+    """A zero-filled float32 array of ``shape``: ``out`` cleared, or a new one."""
+    if out is None:
+        return np.zeros(shape, dtype=np.float32)
+    if out.shape != shape or out.dtype != np.float32:
+        raise ValueError(
+            f"out must be a float32 array of shape {shape}, got {out.dtype} {out.shape}"
+        )
+    out.fill(0.0)
+    return out
 
 
 _DEFAULT_MAP = MotionLabelMap.default()
