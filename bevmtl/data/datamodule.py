@@ -320,6 +320,12 @@ class BEVDataModule(pl.LightningDataModule):
         if stage in (None, "test", "predict") and "test" not in self.datasets:
             self.datasets["test"] = self._dataset(self._index(self.test_split))
 
+    def dataset(self, split: str) -> WindowDataset:
+        """Every window of ``split`` (no frame filter, no augmentation), e.g. for pictures."""
+        if split not in self.splits:
+            raise ValueError(f"split {split!r} is not one of data.splits {sorted(self.splits)}")
+        return self._dataset(self._index(split))
+
     def _dataset(
         self,
         index: SemanticKITTIIndex,

@@ -20,3 +20,8 @@ progress_bar:
 lr_monitor:
   _target_: pytorch_lightning.callbacks.LearningRateMonitor
   logging_interval: epoch
+bev_images:
+  _target_: bevmtl.callbacks.BEVImageLogger
+  num_windows: 4
+  every_n_epochs: 1
+  task: motion

@@ -1,0 +1,156 @@
+"""``bevmtl-viz``: BEV pictures of windows like the paper's Fig. 1 and Fig. 3.
+
+For each window: ``fig1_<seq>_<frame>.png`` (frames t, t-1, t-2 as red, green, blue; the
+ground-truth mask; with ``ckpt_path``, the predicted mask and the error overlay: true positives
+green, false positives red, false negatives blue) and ``fig3_<seq>_<frame>.png`` (the residual
+of frame t with each past frame: static overlap bright, moving objects dark). Forward is up and
+the axes are metric; ground-truth boxes are outlined where the data has them (synthetic
+``boxes/``). ``animate=true`` adds ``sequence_<seq>.gif``.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import hydra
+import numpy as np
+import torch
+from omegaconf import DictConfig
+
+from bevmtl.config import build, register_resolvers
+from bevmtl.fileio import atomic_path
+from bevmtl.models.multitask import MultiTaskModel
+from bevmtl.viz import error_rgb, frames_rgb, mask_rgb, render_panels, residual_gray, upscale
+
+log = logging.getLogger("bevmtl.viz")
+
+__all__ = ["main", "render"]
+
+
+def _model(cfg: DictConfig, datamodule: Any) -> MultiTaskModel | None:
+    if not cfg.get("ckpt_path"):
+        return None
+    from bevmtl.cli.eval import _check_data, load_checkpoint
+
+    ckpt_cfg, state = load_checkpoint(cfg.ckpt_path)
+    _check_data(ckpt_cfg, datamodule, cfg.ckpt_path)
+    model: MultiTaskModel = build(ckpt_cfg["model"])
+    model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
+    return model.eval()
+
+
+def _predict(model: MultiTaskModel | None, bev: torch.Tensor) -> np.ndarray | None:
+    """``(H, W) bool`` predicted moving mask of one window ``(T, C, H, W)``, or None."""
+    if model is None or "motion" not in model.tasks:
+        return None
+    with torch.inference_mode():
+        logits = model({"bev": bev[None]})["motion"]["logits"][0]
+    return logits.argmax(0).numpy().astype(bool)
+
+
+def _boxes(dataset: Any, sample: dict[str, Any]) -> dict[str, np.ndarray]:
+    """Ground-truth boxes of the window's current scan, where the sequence has ``boxes/``."""
+    from bevmtl.data.synth import read_boxes
+
+    meta = sample["meta"]
+    seq = dataset.index.sequences[meta["sequence"]]
+    path = seq.path / "boxes" / f"{meta['frame']:06d}.txt"
+    return {"ground truth": read_boxes(path).boxes} if path.is_file() else {}
+
+
+def _panels(sample: dict[str, Any], pred: np.ndarray | None) -> list[tuple[str, np.ndarray]]:
+    bev = sample["bev"].numpy()
+    panels = [(f"frames t, t-1, t-2 (T={bev.shape[0]})", frames_rgb(bev))]
+    truth = sample["motion"].numpy().astype(np.uint8) if "motion" in sample else None
+    if truth is not None:
+        panels.append(("ground truth", mask_rgb(truth)))
+    if pred is not None:
+        shown = pred.astype(np.uint8)
+        if truth is not None:
+            shown[truth == 255] = 255  # nothing to predict where the scan has no point
+        panels.append(("prediction", mask_rgb(shown)))
+        if truth is not None:
+            panels.append(("errors: TP green, FP red, FN blue", error_rgb(pred, truth)))
+    return panels
+
+
+def render(cfg: DictConfig) -> list[Path]:
+    """Write the pictures described by ``cfg`` (``conf/viz.yaml``); returns their paths."""
+    from bevmtl.models.residual import ResidualLayer
+
+    datamodule = build(cfg.data)
+    datamodule.prepare_data()
+    dataset = datamodule.dataset(cfg.split)
+    model = _model(cfg, datamodule)
+    out = Path(cfg.out_dir)
+    residual = ResidualLayer(mode=cfg.residual)
+    written = []
+    for k in cfg.windows:
+        if not 0 <= int(k) < len(dataset):
+            raise IndexError(f"windows: {k} is outside split {cfg.split!r} (0..{len(dataset) - 1})")
+        sample = dataset[int(k)]
+        meta = sample["meta"]
+        tag = f"{meta['sequence']}_{meta['frame']:06d}"
+        pred = _predict(model, sample["bev"])
+        boxes = _boxes(dataset, sample)
+        written.append(
+            render_panels(
+                _panels(sample, pred),
+                datamodule.grid,
+                out / f"fig1_{tag}.png",
+                boxes,
+                title=f"sequence {meta['sequence']}, frame {meta['frame']}",
+            )
+        )
+        with torch.no_grad():
+            res = residual(sample["bev"][None])[0].numpy()
+        panels = [
+            (f"residual t, t-{j + 1} ({cfg.residual})", residual_gray(r)) for j, r in enumerate(res)
+        ]
+        if panels:
+            written.append(render_panels(panels, datamodule.grid, out / f"fig3_{tag}.png", boxes))
+    if cfg.animate:
+        written.append(_animate(cfg, dataset, model, out))
+    for p in written:
+        log.info("wrote %s", p)
+    return written
+
+
+def _animate(cfg: DictConfig, dataset: Any, model: MultiTaskModel | None, out: Path) -> Path:
+    """An animated GIF of one sequence: frames (and prediction) side by side, forward up."""
+    from PIL import Image
+
+    first = dataset.index.items[dataset.items[int(cfg.windows[0])]][0] if cfg.windows else None
+    name = str(cfg.sequence) if cfg.get("sequence") is not None else first
+    positions = [i for i, k in enumerate(dataset.items) if dataset.index.items[k][0] == name]
+    if not positions:
+        raise ValueError(f"sequence={name!r} has no windows in split {cfg.split!r}")
+    images = []
+    for i in positions[: int(cfg.max_animation_frames)]:
+        sample = dataset[i]
+        tiles = [frames_rgb(sample["bev"].numpy())]
+        pred = _predict(model, sample["bev"])
+        if pred is not None:
+            tiles.append(mask_rgb(pred.astype(np.uint8)))
+        elif "motion" in sample:
+            tiles.append(mask_rgb(sample["motion"].numpy().astype(np.uint8)))
+        images.append(Image.fromarray(np.concatenate([upscale(t) for t in tiles], axis=1)))
+    path = out / f"sequence_{name}.gif"
+    with atomic_path(path, suffix=".gif") as tmp:
+        images[0].save(
+            tmp, format="GIF", save_all=True, append_images=images[1:], duration=100, loop=0
+        )
+    return path
+
+
+@hydra.main(version_base="1.3", config_path="pkg://bevmtl.conf", config_name="viz")
+def main(cfg: DictConfig) -> None:
+    render(cfg)
+
+
+register_resolvers()
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,178 @@
+"""Pictures: pixels of constructed inputs, bevmtl-viz end to end, the TensorBoard callback."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_training import TINY, _compose, _train_cfg
+
+from bevmtl.data.labels import IGNORE, MOVING, STATIC
+from bevmtl.models.residual import ResidualLayer
+from bevmtl.viz import (
+    ERROR_COLOURS,
+    MASK_COLOURS,
+    box_corners,
+    error_rgb,
+    frames_rgb,
+    mask_rgb,
+    render_panels,
+    residual_gray,
+    upscale,
+)
+
+H, W = 6, 4  # rows along x (forward), columns along y (left)
+
+
+@pytest.fixture(scope="module")
+def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from bevmtl.data.synth import SynthConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("synth")
+    cfg = SynthConfig(num_sequences=2, num_frames=6, num_azimuth=600, quiet_stretches=0, seed=3)
+    generate_dataset(root, cfg)
+    return root
+
+
+def test_frames_current_frame_is_red_and_forward_is_up():
+    bev = np.zeros((3, 3, H, W), dtype=np.float32)
+    bev[0, 0, 5, 0] = 1.0  # frame t: far ahead (last row = largest x), rightmost column (min y)
+    bev[1, 0, 0, 3] = 0.5  # frame t-1: close, leftmost column (max y)
+    img = frames_rgb(bev)
+    assert img.shape == (H, W, 3) and img.dtype == np.uint8
+    # forward up: the largest x is the top image row; +y is the image's left
+    r, g, b = img[0, W - 1]
+    assert r > 0 and g == 0 and b == 0
+    r, g, b = img[H - 1, 0]
+    assert r == 0 and g > 0 and b == 0
+    assert img.sum() == img[0, W - 1].sum() + img[H - 1, 0].sum()
+
+
+def test_moving_cell_in_prediction_colour_at_its_place():
+    labels = np.full((H, W), IGNORE, dtype=np.uint8)
+    labels[4, 1] = MOVING  # x row 4, y column 1
+    labels[1, 2] = STATIC
+    img = mask_rgb(labels)
+    assert tuple(img[H - 1 - 4, W - 1 - 1]) == MASK_COLOURS[MOVING]
+    assert tuple(img[H - 1 - 1, W - 1 - 2]) == MASK_COLOURS[STATIC]
+    assert (img.reshape(-1, 3) == MASK_COLOURS[IGNORE]).all(axis=1).sum() == H * W - 2
+
+
+def test_error_overlay_colours():
+    labels = np.full((H, W), STATIC, dtype=np.uint8)
+    labels[0, 0] = MOVING  # predicted moving -> TP
+    labels[0, 1] = MOVING  # missed -> FN
+    labels[0, 3] = IGNORE
+    pred = np.zeros((H, W), bool)
+    pred[0, 0] = pred[2, 2] = pred[0, 3] = True  # (2, 2) is a false positive; (0, 3) ignored
+    img = error_rgb(pred, labels)
+    at = lambda r, c: tuple(img[H - 1 - r, W - 1 - c])  # noqa: E731
+    assert at(0, 0) == ERROR_COLOURS["tp"]
+    assert at(0, 1) == ERROR_COLOURS["fn"]
+    assert at(2, 2) == ERROR_COLOURS["fp"]
+    assert at(3, 3) == ERROR_COLOURS["tn"]
+    assert at(0, 3) == (0, 0, 0)
+    with pytest.raises(ValueError, match="shape"):
+        error_rgb(pred[:2], labels)
+
+
+def test_residual_picture_static_bright_moving_dark():
+    frames = torch.zeros(1, 3, 1, H, W)
+    frames[0, :, 0, 1, 1] = 0.8  # a static cell present in every (compensated) frame
+    for k in range(3):
+        frames[0, k, 0, 3 + k % 2, k] = 0.9  # a moving object at another cell in each frame
+    res = ResidualLayer("mul")(frames)[0].numpy()
+    img = residual_gray(res[0])
+    assert (img[H - 1 - 1, W - 1 - 1] >= 250).all()  # normalised to its maximum: white
+    assert tuple(img[H - 1 - 3, W - 1 - 0]) == (0, 0, 0)
+
+
+def test_box_corners_hand_computed():
+    corners = box_corners(np.array([[10.0, 2.0, -1.0, 4.0, 2.0, 1.5, np.pi / 2]]))
+    assert corners.shape == (1, 4, 2)
+    xs, ys = sorted(set(np.round(corners[0, :, 0], 6))), sorted(set(np.round(corners[0, :, 1], 6)))
+    assert xs == [9.0, 11.0] and ys == [0.0, 4.0]  # length now runs along y
+    with pytest.raises(ValueError, match="boxes"):
+        box_corners(np.zeros((2, 5)))
+
+
+def test_upscale_and_render_panels(tmp_path: Path):
+    from matplotlib import image as mpimg
+
+    from bevmtl.geometry import BEVGrid
+
+    img = mask_rgb(np.zeros((H, W), np.uint8))
+    big = upscale(img, min_height=30)
+    assert big.shape == (30, 20, 3) and (big[:5, :5] == img[0, 0]).all()
+    grid = BEVGrid(x_range=(0, 0.6), y_range=(-0.2, 0.2), resolution=0.1)
+    boxes = {"ground truth": np.array([[0.3, 0.0, 0.0, 0.2, 0.2, 0.2, 0.0]])}
+    path = render_panels([("a", img), ("b", img)], grid, tmp_path / "p.png", boxes, title="t")
+    assert mpimg.imread(path).shape[2] in (3, 4)
+    assert not list(tmp_path.glob(".*tmp*"))
+
+
+def test_bevmtl_viz_end_to_end(tiny_root: Path, tmp_path: Path):
+    from PIL import Image
+
+    from bevmtl.cli.train import train
+    from bevmtl.cli.viz import render
+
+    out = tmp_path / "run"
+    train(_train_cfg(tiny_root, out, "test_after_fit=false"))
+    cfg = _compose(
+        "viz",
+        [
+            f"data.root={tiny_root}",
+            *TINY[:6],
+            f"ckpt_path={out / 'checkpoints' / 'last.ckpt'}",
+            "windows=[1,3]",
+            "animate=true",
+        ],
+        tmp_path / "viz",
+    )
+    paths = {p.name for p in render(cfg)}
+    assert paths == {
+        "fig1_01_000001.png",
+        "fig3_01_000001.png",
+        "fig1_01_000003.png",
+        "fig3_01_000003.png",
+        "sequence_01.gif",
+    }
+    with Image.open(tmp_path / "viz" / "sequence_01.gif") as gif:
+        assert gif.n_frames == 6  # every window of the validation sequence
+    bad = _compose("viz", [f"data.root={tiny_root}", *TINY[:6], "windows=[99]"], tmp_path / "v2")
+    with pytest.raises(IndexError, match="windows: 99"):
+        render(bad)
+
+
+def test_callback_logs_validation_images_to_tensorboard(tiny_root: Path, tmp_path: Path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from bevmtl.cli.train import train
+
+    out = tmp_path / "run"
+    # Lightning's fast_dev_run swaps every logger for a dummy one, so this is the same one-batch
+    # run spelt out: one epoch of one training and one validation batch with real loggers.
+    overrides = [o for o in TINY if o != "logger=none"]
+    train(
+        _train_cfg_list(
+            tiny_root,
+            out,
+            overrides,
+            "trainer.limit_train_batches=1",
+            "trainer.limit_val_batches=1",
+            "test_after_fit=false",
+        )
+    )
+    events = EventAccumulator(str(out / "tensorboard"), size_guidance={"images": 0})
+    events.Reload()
+    tags = events.Tags()["images"]
+    assert len(tags) == 4 and all(t.startswith("val/motion/bev_01_") for t in tags)
+    image = events.Images(tags[0])[0]
+    assert image.height >= 256 and image.width > image.height
+
+
+def _train_cfg_list(root: Path, out: Path, base: list[str], *extra: str):
+    return _compose("train", [f"data.root={root}", *base, *extra], out)
