@@ -129,3 +129,14 @@ def make_sequence(tmp_path: Path) -> MakeSequence:
 def synthetic_sequence(make_sequence: MakeSequence) -> SyntheticSequence:
     """5 labelled scans x 100 points, sequence "00", under ``tmp_path``."""
     return make_sequence()
+
+
+@pytest.fixture(scope="session")
+def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny synthetic dataset (2 sequences x 6 sparse scans, no quiet stretch), made once."""
+    from bevmtl.data.synth import SynthConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("synth")
+    cfg = SynthConfig(num_sequences=2, num_frames=6, num_azimuth=600, quiet_stretches=0, seed=3)
+    generate_dataset(root, cfg)
+    return root

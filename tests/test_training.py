@@ -14,7 +14,6 @@ from omegaconf import DictConfig, open_dict
 
 from bevmtl.data.datamodule import BEVDataModule, collate_windows
 from bevmtl.data.semantickitti import DataError, SemanticKITTISequence
-from bevmtl.data.synth import SynthConfig, generate_dataset
 
 TINY = [
     "data.splits={train:['00'],val:['01'],test:['01']}",
@@ -31,14 +30,6 @@ TINY = [
     "trainer.limit_test_batches=2",
     "logger=none",
 ]
-
-
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("synth")
-    cfg = SynthConfig(num_sequences=2, num_frames=6, num_azimuth=600, quiet_stretches=0, seed=3)
-    generate_dataset(root, cfg)
-    return root
 
 
 def _tiny_datamodule(root: Path) -> BEVDataModule:

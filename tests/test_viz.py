@@ -26,16 +26,6 @@ from bevmtl.viz import (
 H, W = 6, 4  # rows along x (forward), columns along y (left)
 
 
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from bevmtl.data.synth import SynthConfig, generate_dataset
-
-    root = tmp_path_factory.mktemp("synth")
-    cfg = SynthConfig(num_sequences=2, num_frames=6, num_azimuth=600, quiet_stretches=0, seed=3)
-    generate_dataset(root, cfg)
-    return root
-
-
 def test_frames_current_frame_is_red_and_forward_is_up():
     bev = np.zeros((3, 3, H, W), dtype=np.float32)
     bev[0, 0, 5, 0] = 1.0  # frame t: far ahead (last row = largest x), rightmost column (min y)

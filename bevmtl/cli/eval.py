@@ -7,7 +7,9 @@ The model is rebuilt from the config stored in the checkpoint (``hparams["config
 checkpoint loads with ``torch.load(weights_only=True)``). Predictions go to
 ``<predictions_dir>/sequences/NN/predictions/NNNNNN.label`` (9 static / 251 moving per point,
 points outside the grid static), the layout semantic-kitti-api's ``evaluate_mos.py`` reads.
-The metrics table is printed and saved as ``metrics.json`` and ``metrics.md``.
+The metrics table is printed and saved as ``metrics.json`` and ``metrics.md``; ``plots/`` gets the
+moving IoU per sequence and per frame, the confusion matrix and ``per_frame.csv``
+(``bevmtl.report``).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from omegaconf import DictConfig
 
 from bevmtl.config import build, register_resolvers
 from bevmtl.fileio import atomic_write_text
+from bevmtl.report import FrameStatsAccumulator, write_report
 
 log = logging.getLogger("bevmtl.eval")
 
@@ -104,10 +107,16 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     )
     results = trainer.test(module, datamodule=datamodule, verbose=False)
     metrics = {k.replace("test/", f"{split}/", 1): float(v) for k, v in results[0].items()}
-    if cfg.write_predictions:
-        n = _write_predictions(module, datamodule, Path(cfg.predictions_dir), write_predictions)
-        log.info("wrote %d prediction files under %s", n, cfg.predictions_dir)
+    root = Path(cfg.predictions_dir) if cfg.write_predictions else None
+    n, stats = _write_predictions(module, datamodule, root, write_predictions)
+    if root is not None:
+        log.info("wrote %d prediction files under %s", n, root)
     out = Path(cfg.paths.output_dir)
+    if len(stats):
+        for path in write_report(stats, out / "plots"):
+            log.info("wrote %s", path)
+    else:
+        log.info("split %s has no labelled motion frames: no plots written", split)
     table = _table(metrics)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     atomic_write_text(out / "metrics.md", table + "\n")
@@ -117,18 +126,32 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     return metrics
 
 
-def _write_predictions(module: Any, datamodule: Any, root: Path, write: Any) -> int:
+def _write_predictions(
+    module: Any, datamodule: Any, root: Path | None, write: Any
+) -> tuple[int, FrameStatsAccumulator]:
+    """Run the model over the test split: per-frame BEV statistics of every labelled window,
+    and, when ``root`` is given, one ``.label`` file per window written with ``write``.
+
+    Returns ``(number of .label files written, statistics)``.
+    """
     from bevmtl.tasks.motion import points_from_cells
 
+    stats = FrameStatsAccumulator()
     task = dict(module.model.tasks).get("motion")
     if task is None:
-        return 0
+        return 0, stats
     module.eval()
     n = 0
     with torch.inference_mode():
         for batch in datamodule.test_dataloader():
             moving = task.decode(module.model(batch)["motion"])["moving"]
+            labels = batch.get("motion")
+            has = batch.get("has_motion")
             for b, meta in enumerate(batch["meta"]):
+                if labels is not None and (has is None or bool(has[b])):
+                    stats.add(meta["sequence"], meta["frame"], moving[b], labels[b])
+                if root is None:
+                    continue
                 flags = points_from_cells(moving[b], batch["point_cells"][b])
                 path = (
                     root
@@ -139,7 +162,7 @@ def _write_predictions(module: Any, datamodule: Any, root: Path, write: Any) -> 
                 )
                 write(path, flags.cpu().numpy())
                 n += 1
-    return n
+    return n, stats
 
 
 def _table(metrics: dict[str, float]) -> str:
