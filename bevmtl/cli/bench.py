@@ -139,7 +139,6 @@ def bench_model(overrides: list[str], repeat: int, train_steps: int, loader_batc
     t, c = int(cfg.data.num_frames), len(cfg.data.channels)
     model = build(cfg.model).eval()
     x = torch.rand(1, t, c, *grid.shape)
-    batch = {"bev": x}
     print(f"model: {[*model.tasks]} at {grid.shape[0]}x{grid.shape[1]} cells, T={t}, C={c}")
     print(f"  parameters {count_parameters(model):,}   FP32 {fp32_size_mb(model):.2f} MB")
     head = model.tasks["motion"].head if "motion" in model.tasks else model
@@ -171,7 +170,6 @@ def bench_model(overrides: list[str], repeat: int, train_steps: int, loader_batc
         opt.step()
     dt = time.perf_counter() - t0
     print(f"  training (2 threads, batch {bs}): {train_steps * bs / dt:.2f} samples/s")
-    del batch
     dm = build(cfg.data)
     dm.prepare_data()
     dm.setup("fit")

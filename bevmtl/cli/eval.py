@@ -51,6 +51,25 @@ def load_checkpoint(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.T
     return config, ckpt["state_dict"]
 
 
+def load_model(path: str | Path, datamodule: Any | None = None) -> tuple[Any, dict[str, Any]]:
+    """``(model in eval mode, its config)`` rebuilt from a checkpoint.
+
+    With ``datamodule`` the checkpoint's grid, channels and T are checked against it first.
+    """
+    ckpt_cfg, state = load_checkpoint(path)
+    if datamodule is not None:
+        _check_data(ckpt_cfg, datamodule, str(path))
+    model = build(ckpt_cfg["model"])
+    try:
+        model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
+    except RuntimeError as err:
+        first = str(err).splitlines()[1].strip() if "\n" in str(err) else str(err)
+        raise CheckpointError(
+            f"ckpt_path={path}: weights do not fit the model in its config ({first})"
+        ) from err
+    return model.eval(), ckpt_cfg
+
+
 def _check_data(ckpt_cfg: dict[str, Any], data: Any, path: str) -> None:
     trained = ckpt_cfg.get("data", {})
     now = {"num_frames": data.num_frames, "channels": list(data.encoder.channels)}
@@ -78,20 +97,10 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     """
     import pytorch_lightning as pl
 
-    from bevmtl.data.semantickitti import write_predictions
     from bevmtl.training import BEVMTLModule
 
-    ckpt_cfg, state = load_checkpoint(cfg.ckpt_path)
     datamodule = build(cfg.data)
-    _check_data(ckpt_cfg, datamodule, cfg.ckpt_path)
-    model = build(ckpt_cfg["model"])
-    try:
-        model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
-    except RuntimeError as err:
-        first = str(err).splitlines()[1].strip() if "\n" in str(err) else str(err)
-        raise CheckpointError(
-            f"ckpt_path={cfg.ckpt_path}: weights do not fit the model in its config ({first})"
-        ) from err
+    model, ckpt_cfg = load_model(cfg.ckpt_path, datamodule)
     module = BEVMTLModule(model, optimizer=torch.optim.SGD, run_config=ckpt_cfg)
     split = cfg.split
     if split not in datamodule.splits:
@@ -108,7 +117,7 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     results = trainer.test(module, datamodule=datamodule, verbose=False)
     metrics = {k.replace("test/", f"{split}/", 1): float(v) for k, v in results[0].items()}
     root = Path(cfg.predictions_dir) if cfg.write_predictions else None
-    n, stats = _write_predictions(module, datamodule, root, write_predictions)
+    n, stats = _write_predictions(module, datamodule, root)
     if root is not None:
         log.info("wrote %d prediction files under %s", n, root)
     out = Path(cfg.paths.output_dir)
@@ -127,13 +136,14 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
 
 
 def _write_predictions(
-    module: Any, datamodule: Any, root: Path | None, write: Any
+    module: Any, datamodule: Any, root: Path | None
 ) -> tuple[int, FrameStatsAccumulator]:
     """Run the model over the test split: per-frame BEV statistics of every labelled window,
-    and, when ``root`` is given, one ``.label`` file per window written with ``write``.
+    and, when ``root`` is given, one official ``.label`` file per window.
 
     Returns ``(number of .label files written, statistics)``.
     """
+    from bevmtl.data.semantickitti import write_predictions
     from bevmtl.tasks.motion import points_from_cells
 
     stats = FrameStatsAccumulator()
@@ -160,7 +170,7 @@ def _write_predictions(
                     / "predictions"
                     / f"{meta['frame']:06d}.label"
                 )
-                write(path, flags.cpu().numpy())
+                write_predictions(path, flags.cpu().numpy())
                 n += 1
     return n, stats
 

@@ -32,13 +32,10 @@ __all__ = ["main", "render"]
 def _model(cfg: DictConfig, datamodule: Any) -> MultiTaskModel | None:
     if not cfg.get("ckpt_path"):
         return None
-    from bevmtl.cli.eval import _check_data, load_checkpoint
+    from bevmtl.cli.eval import load_model
 
-    ckpt_cfg, state = load_checkpoint(cfg.ckpt_path)
-    _check_data(ckpt_cfg, datamodule, cfg.ckpt_path)
-    model: MultiTaskModel = build(ckpt_cfg["model"])
-    model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
-    return model.eval()
+    model: MultiTaskModel = load_model(cfg.ckpt_path, datamodule)[0]
+    return model
 
 
 def _predict(model: MultiTaskModel | None, bev: torch.Tensor) -> np.ndarray | None:
