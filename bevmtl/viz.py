@@ -8,6 +8,7 @@ picture looks like a map seen from above with the car driving up the page.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -159,7 +160,9 @@ def render_panels(
     panels: list[tuple[str, npt.NDArray[np.uint8]]],
     grid: BEVGrid,
     path: str | os.PathLike[str],
-    boxes: dict[str, npt.NDArray[np.float64]] | None = None,
+    boxes: dict[str, npt.NDArray[np.float64]]
+    | Sequence[dict[str, npt.NDArray[np.float64]]]
+    | None = None,
     title: str | None = None,
 ) -> Path:
     """A row of forward-up BEV images with metric axes, written as PNG (atomically).
@@ -169,7 +172,8 @@ def render_panels(
         grid: the BEV grid; the axes show x forward (up) and y left (left), metres.
         path: output PNG.
         boxes: optional ``{"ground truth": (M, 7), "predicted": (K, 7)}`` boxes in the LiDAR
-            frame, outlined on every panel (ground truth white, predictions yellow).
+            frame, outlined on every panel (ground truth white, predictions yellow); or a list
+            of such dicts, one per panel.
         title: optional figure title.
     """
     import matplotlib
@@ -179,15 +183,23 @@ def render_panels(
 
     (x0, x1), (y0, y1) = grid.x_range, grid.y_range
     fig, axes = plt.subplots(1, len(panels), figsize=(3.2 * len(panels), 4.2), squeeze=False)
-    colours = {"ground truth": "white", "predicted": "yellow"}
-    for ax, (name, image) in zip(axes[0], panels, strict=True):
+    colours = {
+        "ground truth": "white",
+        "predicted": "yellow",
+        "static": "white",
+        "moving": "orange",
+    }
+    per_panel = list(boxes) if isinstance(boxes, Sequence) else [boxes or {}] * len(panels)
+    if len(per_panel) != len(panels):
+        raise ValueError(f"boxes: {len(per_panel)} box sets for {len(panels)} panels")
+    for ax, (name, image), shown in zip(axes[0], panels, per_panel, strict=True):
         # image row 0 is x_max, column 0 is y_max: extent = (left, right, bottom, top)
         ax.imshow(image, extent=(y1, y0, x0, x1), interpolation="nearest")
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("y [m] (left +)", fontsize=8)
         ax.set_ylabel("x [m] (forward)", fontsize=8)
         ax.tick_params(labelsize=7)
-        for kind, arr in (boxes or {}).items():
+        for kind, arr in shown.items():
             for corners in box_corners(arr):
                 loop = np.vstack([corners, corners[:1]])
                 ax.plot(loop[:, 1], loop[:, 0], color=colours.get(kind, "cyan"), lw=0.8)

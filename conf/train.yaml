@@ -3,6 +3,7 @@
 defaults:
   - paths: default
   - data: synthetic
+  - augment: none
   - backbone: none
   - task: [motion]
   - optimizer: adamw

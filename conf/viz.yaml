@@ -5,6 +5,7 @@
 defaults:
   - paths: default
   - data: synthetic
+  - augment: none
   - hydra: default
   - _self_
 
@@ -15,5 +16,9 @@ windows: [0]          # window indices within the split
 animate: false        # also write an animated GIF of a whole sequence of the split
 sequence: null        # which sequence to animate (default: that of the first window)
 max_animation_frames: 100
+# augmented=true: also write augment_<seq>_<frame>.png, each window before and after the
+# augmentation chosen with augment=... (e.g. augment=cutpaste), drawn with seed (seed, window)
+augmented: false
+seed: 0
 residual: mul         # residual of Fig. 3: mul or sub (the residual layer's modes)
 out_dir: ${paths.output_dir}

@@ -5,18 +5,23 @@
     bevmtl-train loss@tasks.motion.losses=wce_lovasz trainer.max_epochs=5
     bevmtl-train ckpt_path=outputs/train/<run>/checkpoints/last.ckpt   # resume
 
-Returns the ``optimized_metric`` so that Hydra sweepers (Optuna) can optimise it.
+Returns the ``optimized_metric`` so that Hydra sweepers (Optuna) can optimise it, and writes the
+final metrics (with the best checkpoint, its score and the frame filter's window counts) to
+``<output_dir>/metrics.json``.
 """
 
 from __future__ import annotations
 
+import json
 import logging
+from pathlib import Path
 from typing import Any
 
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from bevmtl.config import build, register_resolvers, to_plain
+from bevmtl.fileio import atomic_write_text
 
 log = logging.getLogger("bevmtl.train")
 
@@ -59,6 +64,15 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     if best:
         log.info("best checkpoint: %s", best)
         metrics["best_model_path"] = best
+        score = getattr(trainer.checkpoint_callback, "best_model_score", None)
+        if score is not None:
+            metrics["best_model_score"] = float(score)
+    windows = getattr(datamodule, "train_windows", None)
+    if windows is not None:
+        metrics["data/train_windows"], metrics["data/train_windows_total"] = windows
+    out = OmegaConf.select(cfg, "paths.output_dir", throw_on_resolution_failure=False)
+    if out and trainer.is_global_zero:
+        atomic_write_text(Path(out) / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     return metrics
 
 

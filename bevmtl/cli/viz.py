@@ -5,7 +5,10 @@ ground-truth mask; with ``ckpt_path``, the predicted mask and the error overlay:
 green, false positives red, false negatives blue) and ``fig3_<seq>_<frame>.png`` (the residual
 of frame t with each past frame: static overlap bright, moving objects dark). Forward is up and
 the axes are metric; ground-truth boxes are outlined where the data has them (synthetic
-``boxes/``). ``animate=true`` adds ``sequence_<seq>.gif``.
+``boxes/``). ``animate=true`` adds ``sequence_<seq>.gif``. ``augmented=true`` with an
+augmentation (``augment=cutpaste``) adds ``augment_<seq>_<frame>.png``: the window before and
+after it (frames, ground truth and boxes), drawn with the seed ``(seed, window)``, the draw the
+frame filter uses for that window.
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ def _predict(model: MultiTaskModel | None, bev: torch.Tensor) -> np.ndarray | No
 
 def _boxes(dataset: Any, sample: dict[str, Any]) -> dict[str, np.ndarray]:
     """Ground-truth boxes of the window's current scan, where the sequence has ``boxes/``."""
-    from bevmtl.data.synth import read_boxes
+    from bevmtl.data.boxes import read_boxes
 
     meta = sample["meta"]
     seq = dataset.index.sequences[meta["sequence"]]
@@ -108,10 +111,50 @@ def render(cfg: DictConfig) -> list[Path]:
         ]
         if panels:
             written.append(render_panels(panels, datamodule.grid, out / f"fig3_{tag}.png", boxes))
+    if cfg.get("augmented"):
+        written.extend(_augmented(cfg, datamodule, dataset, out))
     if cfg.animate:
         written.append(_animate(cfg, dataset, model, out))
     for p in written:
         log.info("wrote %s", p)
+    return written
+
+
+def _augmented(cfg: DictConfig, datamodule: Any, dataset: Any, out: Path) -> list[Path]:
+    """``augment_<seq>_<frame>.png`` per window: frames and ground truth before and after."""
+    from bevmtl.data.boxes import Boxes
+
+    if datamodule.augment is None:
+        raise ValueError(
+            "augmented=true needs an augmentation: choose one with augment=<name> "
+            "(conf/augment: standard, cutpaste, cutpaste_standard)"
+        )
+
+    def boxes(b: Boxes | None) -> dict[str, np.ndarray]:
+        if b is None:
+            return {}
+        return {"static": b.boxes[~b.moving], "moving": b.boxes[b.moving]}
+
+    written = []
+    for k in cfg.windows:
+        window = dataset.index[dataset.items[int(k)]]
+        after = datamodule.augment(window, np.random.default_rng([int(cfg.seed), int(k)]))
+        panels, shown = [], []
+        for name, w in (("before", window), ("after", after)):
+            enc = datamodule.encoder.encode_window(w, datamodule.label_map)
+            panels.append((f"{name}: frames t, t-1, t-2", frames_rgb(enc.bev)))
+            shown.append(boxes(w.boxes))
+            if enc.motion is not None:
+                panels.append((f"{name}: ground truth", mask_rgb(enc.motion)))
+                shown.append(boxes(w.boxes))
+        tag = f"{window.sequence}_{window.frame_ids[0]:06d}"
+        title = (
+            f"sequence {window.sequence}, frame {window.frame_ids[0]}: before and after "
+            "augmentation (boxes: static white, moving orange)"
+        )
+        written.append(
+            render_panels(panels, datamodule.grid, out / f"augment_{tag}.png", shown, title=title)
+        )
     return written
 
 

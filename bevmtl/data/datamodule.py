@@ -9,9 +9,15 @@ A sample is a plain dict (DESIGN.md §3):
 * ``meta``: ``{"sequence", "frame", "padded", "num_points"}``.
 
 The training split keeps only windows whose frame t has at least ``min_moving_points`` moving
-points (the paper's frame filter). The per-frame moving-point counts and the training split's BEV
-class frequencies are computed once and cached beside the data (``<root>/.bevmtl_cache/``) under
-a fingerprint of the files, the label mapping and the grid, so a later run reuses them.
+points (the paper's frame filter). With augmentations (``bevmtl.data.augment``) the filter
+applies after them by default (``filter_after_augment``): every training window is augmented
+once with a fixed per-window seed, the windows that then have enough moving points are kept, and
+the class frequencies are counted on those augmented windows; during training a kept window whose
+fresh draw falls short is redrawn a few times.
+
+The per-frame moving-point counts and the training split's BEV class frequencies are computed
+once and cached beside the data (``<root>/.bevmtl_cache/``) under a fingerprint of the files,
+the label mapping and the grid, so a later run reuses them.
 """
 
 from __future__ import annotations
@@ -27,8 +33,9 @@ from typing import Any
 import numpy as np
 import pytorch_lightning as pl
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, get_worker_info
 
+from bevmtl.data.augment import moving_points
 from bevmtl.data.bev import DEFAULT_CHANNELS, BEVEncoder, LabelRule
 from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
 from bevmtl.data.semantickitti import (
@@ -45,7 +52,8 @@ __all__ = ["BEVDataModule", "WindowDataset", "collate_windows"]
 
 log = logging.getLogger(__name__)
 
-Transform = Callable[[Window], Window]
+#: An augmentation: ``(window, rng) -> window`` (``bevmtl.data.augment.Compose``).
+Transform = Callable[[Window, np.random.Generator], Window]
 
 
 def _fingerprint(*parts: object) -> str:
@@ -66,6 +74,12 @@ class WindowDataset(Dataset[dict[str, Any]]):
         augment: optional transform applied to the window before rasterisation.
         cache_dir: optional folder for preprocessed samples (``.npz``, written atomically);
             only used without augmentation.
+        min_moving_points: with ``augment``, a draw whose frame t has fewer moving points is
+            redrawn up to ``redraws`` times (the frame filter after augmentation).
+
+    Random streams: one ``numpy`` generator per process, seeded from ``augment.seed`` and the
+    data-loader worker's torch seed (which ``seed_everything`` and the epoch determine), so a
+    run is reproducible and workers draw different augmentations.
     """
 
     def __init__(
@@ -76,6 +90,8 @@ class WindowDataset(Dataset[dict[str, Any]]):
         items: Sequence[int] | None = None,
         augment: Transform | None = None,
         cache_dir: str | os.PathLike[str] | None = None,
+        min_moving_points: int = 0,
+        redraws: int = 3,
     ) -> None:
         self.index = index
         self.encoder = encoder
@@ -83,6 +99,37 @@ class WindowDataset(Dataset[dict[str, Any]]):
         self.items = list(range(len(index))) if items is None else list(items)
         self.augment = augment
         self.cache_dir = Path(cache_dir) if cache_dir is not None and augment is None else None
+        self.min_moving_points = min_moving_points
+        self.redraws = redraws
+        self._rng: np.random.Generator | None = None
+        self._rng_key: tuple[int, int] | None = None
+        self.short_draws = 0  # kept windows whose every redraw fell short of the filter
+
+    def generator(self) -> np.random.Generator:
+        """This process's augmentation stream (see the class docstring)."""
+        info = get_worker_info()
+        key = (info.id, info.seed) if info is not None else (-1, torch.initial_seed())
+        if self._rng is None or self._rng_key != key:
+            seed = int(getattr(self.augment, "seed", 0))
+            self._rng = np.random.default_rng([seed, key[1] % (1 << 63), key[0] + 1])
+            self._rng_key = key
+        return self._rng
+
+    def _augmented(self, window: Window) -> Window:
+        assert self.augment is not None
+        rng = self.generator()
+        out = self.augment(window, rng)
+        for _ in range(self.redraws if self.min_moving_points > 0 else 0):
+            if moving_points(out.frames[0], self.label_map) >= self.min_moving_points:
+                break
+            out = self.augment(window, rng)
+        else:
+            if (
+                self.min_moving_points > 0
+                and moving_points(out.frames[0], self.label_map) < self.min_moving_points
+            ):
+                self.short_draws += 1
+        return out
 
     def __len__(self) -> int:
         return len(self.items)
@@ -103,7 +150,7 @@ class WindowDataset(Dataset[dict[str, Any]]):
         else:
             window = self.index[k]
             if self.augment is not None:
-                window = self.augment(window)
+                window = self._augmented(window)
             enc = self.encoder.encode_window(window, self.label_map)
             arrays = {"bev": enc.bev, "point_cells": enc.cells, "padded": np.array(enc.padded)}
             if enc.motion is not None and enc.point_motion is not None:
@@ -174,7 +221,12 @@ class BEVDataModule(pl.LightningDataModule):
         poses_file: poses file name inside each sequence.
         batch_size, num_workers, pin_memory: DataLoader settings.
         cache: write and reuse preprocessed samples under ``<root>/.bevmtl_cache``.
-        augment: optional window transform for the training split.
+        augment: optional window augmentation (``bevmtl.data.augment.Compose``, composed from
+            ``conf/augment``), applied to the splits in ``augment_splits``.
+        augment_splits: which stages' datasets are augmented: ``train`` (default), ``val``,
+            ``test``.
+        filter_after_augment: apply the frame filter after augmentation (default), so windows
+            that get synthetic motion count; False filters on the raw labels first.
         class_frequencies: explicit ``[f_static, f_moving]`` instead of measuring them.
         cache_dir: where the caches go (default ``<root>/.bevmtl_cache``; set it for read-only
             data).
@@ -203,6 +255,8 @@ class BEVDataModule(pl.LightningDataModule):
         augment: Transform | None = None,
         class_frequencies: Sequence[float] | None = None,
         cache_dir: str | None = None,
+        augment_splits: Sequence[str] = ("train",),
+        filter_after_augment: bool = True,
     ) -> None:
         super().__init__()
         if num_frames < 1:
@@ -230,6 +284,14 @@ class BEVDataModule(pl.LightningDataModule):
         self.pin_memory = pin_memory
         self.cache = cache
         self.augment = augment
+        unknown = set(augment_splits) - {"train", "val", "test"}
+        if unknown:
+            raise ValueError(f"data.augment_splits: {sorted(unknown)} not among train, val, test")
+        self.augment_splits = tuple(augment_splits)
+        self.filter_after_augment = filter_after_augment
+        #: ``(kept, total)`` training windows of the frame filter, once ``setup("fit")`` ran
+        self.train_windows: tuple[int, int] | None = None
+        self._augmented_frequencies: list[float] | None = None
         self._frequencies = list(class_frequencies) if class_frequencies is not None else None
         self.cache_dir = Path(cache_dir) if cache_dir else self.root / ".bevmtl_cache"
         self.datasets: dict[str, WindowDataset] = {}
@@ -293,13 +355,65 @@ class BEVDataModule(pl.LightningDataModule):
         atomic_write_text(path, json.dumps({"counts": counts}))
         return counts
 
+    def _augments(self, stage: str) -> Transform | None:
+        return self.augment if stage in self.augment_splits else None
+
+    def _filters_augmented(self) -> bool:
+        return (
+            self.min_moving_points > 0
+            and self.filter_after_augment
+            and self._augments("train") is not None
+        )
+
+    def augmented_filter(self, index: SemanticKITTIIndex) -> tuple[list[int], list[int]]:
+        """``(kept windows, [static, moving] cell counts of their frames t)`` after augmentation.
+
+        Each window is augmented once with the seed ``(augment.seed, k)``; cached by a
+        fingerprint of the labels, the augmentation and the filter.
+        """
+        assert self.augment is not None
+        describe = getattr(self.augment, "describe", None)
+        spec = describe() if callable(describe) else repr(self.augment)
+        fp = _fingerprint(
+            self._labels_fingerprint(index), spec, self.min_moving_points, self.num_frames
+        )
+        path = self._cache_root() / f"augmented_filter_{fp}.json"
+        if path.exists():
+            data = json.loads(path.read_text())
+            return list(data["kept"]), list(data["cells"])
+        seed = int(getattr(self.augment, "seed", 0))
+        kept, counts = [], np.zeros(2, dtype=np.int64)
+        for k in range(len(index)):
+            window = self.augment(index[k], np.random.default_rng([seed, k]))
+            frame = window.frames[0]
+            if frame.semantic is None:
+                continue
+            if moving_points(frame, self.label_map) < self.min_moving_points:
+                continue
+            kept.append(k)
+            cells = self.encoder.cell_index(frame.points)
+            labels = self.encoder.encode_labels(cells, self.label_map.motion(frame.semantic))
+            counts += np.bincount(labels[labels != IGNORE].ravel(), minlength=2)[:2]
+        atomic_write_text(path, json.dumps({"kept": kept, "cells": counts.tolist()}))
+        return kept, counts.tolist()
+
     def _train_items(self, index: SemanticKITTIIndex) -> list[int]:
         if self.min_moving_points <= 0:
+            self.train_windows = (len(index), len(index))
             return list(range(len(index)))
-        counts = self.moving_point_counts(index)
-        kept = [k for k, c in enumerate(counts) if c >= self.min_moving_points]
+        if self._filters_augmented():
+            kept, cells = self.augmented_filter(index)
+            total = max(1, sum(cells))
+            self._augmented_frequencies = [c / total for c in cells]
+            when = "after augmentation"
+        else:
+            counts = self.moving_point_counts(index)
+            kept = [k for k, c in enumerate(counts) if c >= self.min_moving_points]
+            when = "before augmentation" if self._augments("train") is not None else ""
+        self.train_windows = (len(kept), len(index))
         log.info(
-            "frame filter: %d of %d training windows have >= %d moving points",
+            "frame filter%s: %d of %d training windows have >= %d moving points",
+            f" ({when})" if when else "",
             len(kept),
             len(index),
             self.min_moving_points,
@@ -314,11 +428,21 @@ class BEVDataModule(pl.LightningDataModule):
     def setup(self, stage: str | None = None) -> None:
         if stage in (None, "fit") and "train" not in self.datasets:
             idx = self._index(self.train_split)
-            self.datasets["train"] = self._dataset(idx, self._train_items(idx), self.augment)
+            items = self._train_items(idx)
+            self.datasets["train"] = self._dataset(
+                idx,
+                items,
+                self._augments("train"),
+                self.min_moving_points if self._filters_augmented() else 0,
+            )
         if stage in (None, "fit", "validate") and "val" not in self.datasets:
-            self.datasets["val"] = self._dataset(self._index(self.val_split))
+            self.datasets["val"] = self._dataset(
+                self._index(self.val_split), None, self._augments("val")
+            )
         if stage in (None, "test", "predict") and "test" not in self.datasets:
-            self.datasets["test"] = self._dataset(self._index(self.test_split))
+            self.datasets["test"] = self._dataset(
+                self._index(self.test_split), None, self._augments("test")
+            )
 
     def dataset(self, split: str) -> WindowDataset:
         """Every window of ``split`` (no frame filter, no augmentation), e.g. for pictures."""
@@ -331,6 +455,7 @@ class BEVDataModule(pl.LightningDataModule):
         index: SemanticKITTIIndex,
         items: Sequence[int] | None = None,
         augment: Transform | None = None,
+        min_moving_points: int = 0,
     ) -> WindowDataset:
         cache = None
         if self.cache:
@@ -343,15 +468,25 @@ class BEVDataModule(pl.LightningDataModule):
                 hashlib.sha256(self.label_map.table.tobytes()).hexdigest(),
             )
             cache = self._cache_root() / f"bev_{fp}"
-        return WindowDataset(index, self.encoder, self.label_map, items, augment, cache)
+        return WindowDataset(
+            index, self.encoder, self.label_map, items, augment, cache, min_moving_points
+        )
 
     # ------------------------------------------------------------------ class frequencies
 
     def class_frequencies(self) -> list[float]:
-        """``[f_static, f_moving]`` of the (filtered) training split's BEV cell labels."""
+        """``[f_static, f_moving]`` of the (filtered) training split's BEV cell labels.
+
+        With the frame filter after augmentation, counted on the augmented windows it kept;
+        otherwise on the raw labels of the kept windows.
+        """
         if self._frequencies is not None:
             return self._frequencies
         self.setup("fit")
+        if self._augmented_frequencies is not None:
+            self._frequencies = self._augmented_frequencies
+            log.info("class frequencies (static, moving), augmented: %s", self._frequencies)
+            return self._frequencies
         ds = self.datasets["train"]
         fp = _fingerprint(self._labels_fingerprint(ds.index), ds.items, self.num_frames)
         path = self._cache_root() / f"class_frequencies_{fp}.json"

@@ -61,6 +61,7 @@ SEMANTIC: dict[str, int] = {
     "vegetation": 70,
     "trunk": 71,
     "terrain": 72,
+    "lane-marking": 60,
     "pole": 80,
     "traffic-sign": 81,
     "moving-car": 252,

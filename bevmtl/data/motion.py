@@ -76,14 +76,21 @@ def compensate_window(window: Window) -> Window:
     compensating twice is a no-op.
     """
     pose_t = window.poses[0]
+    origins = window.sensor_origins().copy()
     frames = [window.frames[0]]
     done: dict[int, Frame] = {id(window.frames[0]): window.frames[0]}
     for frame, pose_k in zip(window.frames[1:], window.poses[1:], strict=True):
         rel = relative_transform(pose_k, pose_t)
+        origins[len(frames)] = rel[:3, :3] @ origins[len(frames)] + rel[:3, 3]
         # Padded past frames are the same object as the scan they repeat: compensate it once,
         # and keep sharing it so later stages can also skip the repeat.
         if id(frame) not in done:
             moved = not np.allclose(rel, np.eye(4), rtol=0.0, atol=1e-12)
             done[id(frame)] = replace(frame, points=_apply(frame.points, rel)) if moved else frame
         frames.append(done[id(frame)])
-    return replace(window, frames=tuple(frames), poses=np.tile(np.eye(4), (len(frames), 1, 1)))
+    return replace(
+        window,
+        frames=tuple(frames),
+        poses=np.tile(np.eye(4), (len(frames), 1, 1)),
+        origins=origins,
+    )

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from bevmtl.data.boxes import Boxes, read_boxes
 from bevmtl.data.labels import MotionLabelMap
 from bevmtl.fileio import atomic_path, atomic_write_text
 
@@ -357,9 +358,22 @@ class SemanticKITTISequence:
     def label_path(self, i: int) -> Path:
         return self.path / "labels" / f"{self._names[self._check(i)]}.label"
 
+    def boxes_path(self, i: int) -> Path:
+        return self.path / "boxes" / f"{self._names[self._check(i)]}.txt"
+
     @property
     def has_labels(self) -> bool:
         return (self.path / "labels").is_dir()
+
+    @property
+    def has_boxes(self) -> bool:
+        """Whether the sequence has per-scan object lists (``boxes/``, the synthetic default)."""
+        return (self.path / "boxes").is_dir()
+
+    def boxes(self, i: int) -> Boxes | None:
+        """The objects of scan ``i`` in its LiDAR frame, or None where it has no boxes file."""
+        path = self.boxes_path(i)
+        return read_boxes(path) if path.is_file() else None
 
     def frame(self, i: int, labels: bool = True) -> Frame:
         """Scan ``i`` and (if present and asked for) its labels, non-finite points dropped."""
@@ -432,6 +446,10 @@ class Window:
         poses: ``(T, 4, 4) float64`` LiDAR poses of those scans.
         padded: ``(T,) bool``; True where a missing past scan (sequence start) was replaced by a
             repeat of the earliest available scan.
+        boxes: the objects of scan t in the frame its points are in, where the sequence has
+            boxes files (``boxes/``); else None.
+        origins: ``(T, 3) float64`` position [m] of each scan's sensor in the frame its points
+            are in; None means the frame's own origin (set by ``compensate_window``).
     """
 
     sequence: str
@@ -439,6 +457,14 @@ class Window:
     frames: tuple[Frame, ...]
     poses: npt.NDArray[np.float64]
     padded: tuple[bool, ...]
+    boxes: Boxes | None = None
+    origins: npt.NDArray[np.float64] | None = None
+
+    def sensor_origins(self) -> npt.NDArray[np.float64]:
+        """``(T, 3) float64`` sensor position [m] of each scan in the frame its points are in."""
+        if self.origins is not None:
+            return self.origins
+        return np.zeros((self.num_frames, 3))
 
     @property
     def num_frames(self) -> int:
@@ -479,6 +505,7 @@ def load_window(seq: SemanticKITTISequence, t: int, num_frames: int, labels: boo
         frames=tuple(frames),
         poses=seq.poses[positions],
         padded=tuple(padded),
+        boxes=seq.boxes(t) if labels else None,
     )
 
 

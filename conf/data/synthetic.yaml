@@ -33,3 +33,8 @@ pin_memory: false
 cache: false
 cache_dir: null
 class_frequencies: null
+# set by the augment group (conf/augment); applied to these stages' datasets
+augment: null
+augment_splits: [train]
+# the frame filter counts moving points after augmentation (false: on the raw labels, before)
+filter_after_augment: true

@@ -1,0 +1,3 @@
+# @package data
+# No augmentation (the default). Other presets: standard, cutpaste, cutpaste_standard.
+augment: null

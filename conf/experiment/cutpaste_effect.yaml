@@ -1,0 +1,26 @@
+# @package _global_
+# The measured effect of cut-and-paste motion (LiMoSeg §3.2) on data with few moving objects:
+#   bevmtl-train -m experiment=cutpaste_effect augment=none,cutpaste
+# Both runs get the same budget of optimizer steps (not epochs: the frame filter keeps more
+# windows with cut-and-paste, so its epochs are longer) and the paper's frame filter (>= 20
+# moving points, applied after augmentation). Network, grid and losses as experiment=quickstart.
+defaults:
+  - quickstart
+  - override /data: synthetic_sparse
+  - _self_
+
+task_name: cutpaste_effect
+data:
+  min_moving_points: 20
+  cache: true          # used where nothing is augmented (validation; training without augment)
+trainer:
+  max_epochs: -1
+  max_steps: 1000
+  check_val_every_n_epoch: null
+  val_check_interval: 250
+module:
+  scheduler_interval: step
+scheduler:
+  T_max: ${trainer.max_steps}
+callbacks:
+  bev_images: null

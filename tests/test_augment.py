@@ -1,0 +1,503 @@
+"""Augmentations of a window: cut-and-paste motion, flip / rotation / scaling / dropout, configs,
+the frame filter after augmentation, and the before/after picture."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+from hydra import compose, initialize_config_module
+from hydra.core.global_hydra import GlobalHydra
+
+from bevmtl.config import build, register_resolvers
+from bevmtl.data.augment import (
+    Compose,
+    CutPasteMotion,
+    RandomFlip,
+    RandomPointDropout,
+    RandomRotation,
+    RandomScaling,
+    moving_points,
+)
+from bevmtl.data.boxes import Boxes
+from bevmtl.data.datamodule import BEVDataModule
+from bevmtl.data.motion import compensate_window
+from bevmtl.data.semantickitti import Frame, Window
+from bevmtl.geometry import BEVGrid
+
+register_resolvers()
+
+CAR, MOVING_CAR, ROAD, BUILDING, VEGETATION = 10, 252, 40, 50, 70
+CAR_BOX = np.array([10.0, 3.0, -0.9, 4.0, 1.8, 1.5, 0.3])  # x, y, z, l, w, h, yaw
+
+
+def _box_points(box: npt.NDArray[np.float64], step: float = 0.3) -> npt.NDArray[np.float32]:
+    """Points filling an oriented box (LiDAR frame, metres), remission 0.5."""
+    x, y, z, length, width, height, yaw = box
+    u, v, w = np.meshgrid(
+        np.arange(-length / 2 + 0.05, length / 2, step),
+        np.arange(-width / 2 + 0.05, width / 2, step),
+        np.arange(-height / 2 + 0.05, height / 2, step),
+        indexing="ij",
+    )
+    c, s = math.cos(yaw), math.sin(yaw)
+    u, v, w = u.ravel(), v.ravel(), w.ravel()
+    pts = np.stack([x + c * u - s * v, y + s * u + c * v, z + w, np.full_like(u, 0.5)], axis=1)
+    return pts.astype(np.float32)
+
+
+def _inside(
+    points: npt.NDArray[np.floating], box: npt.NDArray[np.float64]
+) -> npt.NDArray[np.bool_]:
+    """Which points lie in the oriented box (1 cm tolerance)."""
+    x, y, z, length, width, height, yaw = box
+    dx, dy = points[:, 0] - x, points[:, 1] - y
+    c, s = math.cos(yaw), math.sin(yaw)
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    tol = 0.01
+    return (
+        (np.abs(u) <= length / 2 + tol)
+        & (np.abs(v) <= width / 2 + tol)
+        & (np.abs(points[:, 2] - z) <= height / 2 + tol)
+    )
+
+
+def _frame(extra: npt.NDArray[np.float32] | None = None, clutter: bool = False) -> Frame:
+    """A static street scene in frame t: road grid, a wall at y = 14 m, car instance 7."""
+    gx, gy = np.meshgrid(np.arange(-20.0, 40.0, 0.5), np.arange(-15.0, 15.0, 0.5), indexing="ij")
+    road = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.73), np.zeros(gx.size)], 1)
+    wx, wz = np.meshgrid(np.arange(-20.0, 40.0, 0.2), np.arange(-1.6, 2.0, 0.4), indexing="ij")
+    wall = np.stack([wx.ravel(), np.full(wx.size, 14.0), wz.ravel(), np.ones(wx.size)], 1)
+    car = _box_points(CAR_BOX)
+    parts = [road, wall, car]
+    sem = [np.full(len(road), ROAD), np.full(len(wall), BUILDING), np.full(len(car), CAR)]
+    inst = [np.zeros(len(road)), np.zeros(len(wall)), np.full(len(car), 7)]
+    if clutter:  # bushes on every free cell: nowhere to paste
+        bx, by = np.meshgrid(np.arange(-20, 40, 0.2), np.arange(-15, 15, 0.2), indexing="ij")
+        bush = np.stack([bx.ravel(), by.ravel(), np.full(bx.size, -1.2), np.zeros(bx.size)], 1)
+        parts.append(bush)
+        sem.append(np.full(len(bush), VEGETATION))
+        inst.append(np.zeros(len(bush)))
+    if extra is not None:
+        parts.append(extra)
+        sem.append(np.full(len(extra), BUILDING))
+        inst.append(np.zeros(len(extra)))
+    return Frame(
+        np.concatenate(parts).astype(np.float32),
+        np.concatenate(sem).astype(np.uint16),
+        np.concatenate(inst).astype(np.uint16),
+    )
+
+
+def _window(num_frames: int = 3, padded_last: bool = False, **kwargs: bool) -> Window:
+    """A compensated window (identity poses) of a static scene with the car's box."""
+    frames = [_frame(**kwargs) for _ in range(num_frames)]
+    padded = [False] * num_frames
+    if padded_last:
+        frames[-1], padded[-1] = frames[-2], True
+    boxes = Boxes(
+        names=np.array(["car"]),
+        boxes=CAR_BOX[None].copy(),
+        instance=np.array([7]),
+        moving=np.array([False]),
+        num_points=np.array([len(_box_points(CAR_BOX))]),
+    )
+    return Window(
+        sequence="00",
+        frame_ids=tuple(range(num_frames - 1, -1, -1)),
+        frames=tuple(frames),
+        poses=np.tile(np.eye(4), (num_frames, 1, 1)),
+        padded=tuple(padded),
+        boxes=boxes,
+    )
+
+
+def _cutpaste(**kwargs: object) -> CutPasteMotion:
+    args: dict[str, object] = {"max_objects": 1, "offset_y": (-3.0, 3.0), "speed": (0.5, 1.5)}
+    args.update(kwargs)
+    return CutPasteMotion(**args)  # type: ignore[arg-type]
+
+
+def _centroid(frame: Frame, instance: int) -> npt.NDArray[np.float64]:
+    assert frame.instance is not None
+    return frame.points[frame.instance == instance, :3].astype(np.float64).mean(axis=0)
+
+
+# ----------------------------------------------------------------------------- cut and paste
+
+
+def test_cutpaste_labels_only_pasted_points_moving() -> None:
+    window = _window()
+    out = _cutpaste()(window, np.random.default_rng(0))
+    for before, after in zip(window.frames, out.frames, strict=True):
+        n = len(before.points)
+        assert after.semantic is not None and after.instance is not None
+        # the original points come first, unchanged, with their labels
+        np.testing.assert_array_equal(after.points[:n], before.points)
+        np.testing.assert_array_equal(after.semantic[:n], before.semantic)
+        np.testing.assert_array_equal(after.instance[:n], before.instance)
+        # every appended point is a moving car of the one fresh instance
+        assert len(after.points) - n == len(_box_points(CAR_BOX))
+        assert set(after.semantic[n:].tolist()) == {MOVING_CAR}
+        assert set(after.instance[n:].tolist()) == {8}
+        assert moving_points(after) == len(after.points) - n
+
+
+def test_cutpaste_displacement_grows_along_x() -> None:
+    for seed in range(5):
+        out = _cutpaste()(_window(), np.random.default_rng(seed))
+        shift = [_centroid(f, 8) - _centroid(f, 7) for f in out.frames]
+        dx = [s[0] for s in shift]
+        # oldest frame (last) to current (first): displacement grows along x by v per frame
+        assert dx[2] < dx[1] < dx[0]
+        v = dx[0] - dx[1]
+        assert 0.5 - 1e-4 <= v <= 1.5 + 1e-4
+        assert dx[1] - dx[2] == pytest.approx(v, abs=1e-4)
+        assert [s[1] for s in shift] == pytest.approx([shift[0][1]] * 3, abs=1e-4)
+        assert [s[2] for s in shift] == pytest.approx([0.0] * 3, abs=1e-5)
+
+
+def test_cutpaste_only_in_the_n_most_recent_frames() -> None:
+    out = _cutpaste(num_frames=2)(_window(), np.random.default_rng(1))
+    counts = [moving_points(f) for f in out.frames]
+    assert counts[0] > 0 and counts[1] > 0 and counts[2] == 0
+
+
+def test_cutpaste_no_duplicate_points() -> None:
+    out = _cutpaste(max_objects=3)(_window(), np.random.default_rng(2))
+    for frame in out.frames:
+        assert len(np.unique(frame.points[:, :3], axis=0)) == len(frame.points)
+
+
+def test_cutpaste_boxes_and_instances() -> None:
+    window = _window()
+    out = _cutpaste()(window, np.random.default_rng(3))
+    assert out.boxes is not None and window.boxes is not None
+    assert out.boxes.instance.tolist() == [7, 8]
+    assert out.boxes.moving.tolist() == [False, True]
+    np.testing.assert_array_equal(out.boxes.boxes[0], CAR_BOX)
+    moved = out.boxes.boxes[1]
+    # the moving box holds the copy in scan t and has the original's size and heading
+    np.testing.assert_allclose(moved[2:], CAR_BOX[2:])
+    assert out.frames[0].instance is not None
+    assert _inside(out.frames[0].points[out.frames[0].instance == 8], moved).all()
+    assert out.boxes.num_points[1] == np.count_nonzero(out.frames[0].instance == 8)
+    assert window.boxes.instance.tolist() == [7]  # the input is not modified
+
+
+def test_cutpaste_can_remove_the_original() -> None:
+    out = _cutpaste(keep_original=False)(_window(), np.random.default_rng(4))
+    for frame in out.frames:
+        assert frame.instance is not None
+        assert not (frame.instance == 7).any() and (frame.instance == 8).any()
+    assert out.boxes is not None
+    assert out.boxes.instance.tolist() == [8]
+
+
+def test_cutpaste_rejects_colliding_placements() -> None:
+    window = _window(clutter=True)
+    out = _cutpaste(max_tries=20)(window, np.random.default_rng(5))
+    assert out is window  # every placement lands on a bush
+
+
+def test_cutpaste_rejects_the_ego_vehicle() -> None:
+    # the only offset puts the copy in scan t onto the sensor (x = 0, y = 0)
+    fixed = {"offset_x": (-10.0, -10.0), "offset_y": (-3.0, -3.0), "speed": (1.0, 1.0)}
+    window = _window()
+    assert _cutpaste(**fixed)(window, np.random.default_rng(6)) is window
+    out = _cutpaste(**fixed, ego_half_size=(0.01, 0.01))(window, np.random.default_rng(6))
+    assert moving_points(out.frames[0]) > 0  # the same placement is free without the ego car
+    # past sensors count too: copies at x = 8, 7, 6 m clear the sensor of scan t, but not a
+    # sensor of scan t-1 placed at x = 7 m
+    moved = replace(window, origins=np.array([[0.0, 0.0, 0.0], [7.0, 0.0, 0.0], [0, 0, 0]]))
+    away = {"offset_x": (-2.0, -2.0), "offset_y": (-3.0, -3.0), "speed": (1.0, 1.0)}
+    assert moving_points(_cutpaste(**away)(window, np.random.default_rng(0)).frames[0]) > 0
+    assert _cutpaste(**away)(moved, np.random.default_rng(0)) is moved
+
+
+def test_cutpaste_keeps_the_copy_in_the_grid() -> None:
+    window = _window()
+    out = _cutpaste(x_range=(0.0, 48.0), y_range=(-16.0, 16.0), offset_x=(-15.0, -14.0))(
+        window, np.random.default_rng(7)
+    )
+    assert out is window  # the copy would be behind the sensor, outside the grid
+
+
+def test_cutpaste_leaves_windows_with_motion_alone() -> None:
+    window = _window()
+    frames = list(window.frames)
+    sem = frames[1].semantic.copy()  # type: ignore[union-attr]
+    sem[-1] = 254  # one moving person in a past scan
+    frames[1] = replace(frames[1], semantic=sem)
+    moving = replace(window, frames=tuple(frames))
+    assert _cutpaste()(moving, np.random.default_rng(0)) is moving
+
+
+def test_cutpaste_keeps_padded_frames_shared() -> None:
+    window = _window(padded_last=True)
+    out = _cutpaste()(window, np.random.default_rng(8))
+    assert out.frames[2] is out.frames[1]
+    assert moving_points(out.frames[0]) > 0
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def _points_of(frame: Frame, instance: int) -> npt.NDArray[np.float32]:
+    assert frame.instance is not None
+    return frame.points[frame.instance == instance]
+
+
+@pytest.mark.parametrize(
+    "transform",
+    [RandomFlip(p=1.0), RandomRotation(max_angle_deg=40.0), RandomScaling(0.8, 1.2)],
+    ids=["flip", "rotation", "scaling"],
+)
+def test_geometric_transforms_keep_labels_and_boxes_aligned(transform: object) -> None:
+    window = _window()
+    out = transform(window, np.random.default_rng(9))  # type: ignore[operator]
+    assert out.boxes is not None
+    for before, after in zip(window.frames, out.frames, strict=True):
+        np.testing.assert_array_equal(after.semantic, before.semantic)  # same points, same order
+        np.testing.assert_array_equal(after.instance, before.instance)
+        assert _inside(_points_of(after, 7), out.boxes.boxes[0]).all()
+        # no other point moved into the box (the box is still the car's)
+        assert _inside(after.points, out.boxes.boxes[0]).sum() == len(_points_of(after, 7))
+    # one change for the whole window: frames that were equal stay equal
+    for after in out.frames[1:]:
+        np.testing.assert_array_equal(after.points, out.frames[0].points)
+
+
+def test_flip_by_hand() -> None:
+    out = RandomFlip(p=1.0)(_window(), np.random.default_rng(0))
+    assert out.boxes is not None
+    np.testing.assert_allclose(out.boxes.boxes[0], [10.0, -3.0, -0.9, 4.0, 1.8, 1.5, -0.3])
+    np.testing.assert_allclose(out.frames[0].points[:, 1], -_window().frames[0].points[:, 1])
+
+
+def test_rotation_by_hand_and_origins() -> None:
+    # apply() skips the probability draw: its first draw is the angle
+    drawn = math.radians(np.random.default_rng(11).uniform(-30.0, 30.0))
+    window = replace(_window(), origins=np.array([[0.0, 0, 0], [-1.0, 0, 0], [-2.0, 0, 0]]))
+    out = RandomRotation(max_angle_deg=30.0).apply(window, np.random.default_rng(11))
+    assert abs(drawn) > 0.01
+    assert out.boxes is not None and out.origins is not None
+    c, s = math.cos(drawn), math.sin(drawn)
+    np.testing.assert_allclose(out.boxes.boxes[0, :2], [10 * c - 3 * s, 10 * s + 3 * c], atol=1e-9)
+    assert out.boxes.boxes[0, 6] == pytest.approx(0.3 + drawn)
+    np.testing.assert_allclose(out.origins[2], [-2 * c, -2 * s, 0.0], atol=1e-12)
+
+
+def test_dropout_drops_labels_with_points() -> None:
+    window = _window()
+    out = RandomPointDropout(max_rate=0.5, p=1.0)(window, np.random.default_rng(12))
+    for before, after in zip(window.frames, out.frames, strict=True):
+        assert len(after.points) < len(before.points)
+        assert before.semantic is not None and after.semantic is not None
+        pairs = zip(before.points.tolist(), before.semantic.tolist(), strict=True)
+        lookup = {tuple(p): lab for p, lab in pairs}
+        kept = zip(after.points.tolist(), after.semantic.tolist(), strict=True)
+        assert all(lookup[tuple(p)] == lab for p, lab in kept)
+
+
+def test_same_seed_same_output() -> None:
+    pipeline = Compose(
+        [_cutpaste(max_objects=2), RandomFlip(), RandomRotation(), RandomScaling(),
+         RandomPointDropout(p=1.0)]
+    )  # fmt: skip
+    a = pipeline(_window(), np.random.default_rng(13))
+    b = pipeline(_window(), np.random.default_rng(13))
+    c = pipeline(_window(), np.random.default_rng(14))
+    for fa, fb in zip(a.frames, b.frames, strict=True):
+        np.testing.assert_array_equal(fa.points, fb.points)
+        np.testing.assert_array_equal(fa.semantic, fb.semantic)
+    assert a.boxes is not None and b.boxes is not None
+    np.testing.assert_array_equal(a.boxes.boxes, b.boxes.boxes)
+    assert not np.array_equal(a.frames[0].points[:100], c.frames[0].points[:100])
+
+
+def test_compose_compensates_first(synthetic_sequence: object) -> None:
+    from bevmtl.data.semantickitti import SemanticKITTISequence, load_window
+
+    seq = SemanticKITTISequence(synthetic_sequence.path)  # type: ignore[attr-defined]
+    window = load_window(seq, 2, 3)
+    out = Compose([])(window, np.random.default_rng(0))
+    ref = compensate_window(window)
+    for a, b in zip(out.frames, ref.frames, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
+    assert out.origins is not None
+    np.testing.assert_allclose(out.poses, np.tile(np.eye(4), (3, 1, 1)))
+    # the sensor of scan k sits at the translation of inv(T_t) . T_k in frame t
+    rel = np.linalg.inv(window.poses[0]) @ window.poses[2]
+    np.testing.assert_allclose(out.origins[2], rel[:3, 3], atol=1e-9)
+
+
+def test_invalid_parameters_name_the_field() -> None:
+    with pytest.raises(ValueError, match=r"RandomFlip\.p"):
+        RandomFlip(p=1.5)
+    with pytest.raises(ValueError, match=r"CutPasteMotion\.speed"):
+        CutPasteMotion(speed=(2.0, 1.0))
+    with pytest.raises(ValueError, match="RandomScaling"):
+        RandomScaling(low=0.0)
+
+
+# ----------------------------------------------------------------------------- configs
+
+
+def _augment_names() -> list[str]:
+    import bevmtl.conf
+
+    return sorted(p.stem for p in (Path(bevmtl.conf.__file__).parent / "augment").glob("*.yaml"))
+
+
+@pytest.mark.parametrize("name", _augment_names())
+def test_every_augment_config_composes_and_runs(name: str) -> None:
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
+        cfg = compose("train", overrides=[f"augment={name}", "data.root=unused"])
+    if name == "none":
+        assert cfg.data.augment is None
+        return
+    pipeline = build(cfg.data.augment)
+    assert isinstance(pipeline, Compose) and pipeline.transforms
+    out = pipeline(_window(), np.random.default_rng(0))
+    assert len(out.frames) == 3
+    if "cutpaste" in name:
+        assert moving_points(out.frames[0]) > 0
+
+
+# ----------------------------------------------------------------------------- data module
+
+
+@pytest.fixture(scope="module")
+def quiet_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two short sequences with a quiet stretch (nothing moves) and parked cars."""
+    from bevmtl.data.synth import SynthConfig, generate_dataset
+
+    root = tmp_path_factory.mktemp("quiet")
+    cfg = SynthConfig(
+        num_sequences=1, num_frames=10, num_azimuth=800, quiet_stretches=1, quiet_length=6, seed=5
+    )
+    generate_dataset(root, cfg)
+    return root
+
+
+def _quiet_datamodule(root: Path, augment: Compose | None, **kwargs: object) -> BEVDataModule:
+    return BEVDataModule(
+        str(root),
+        splits={"train": ["00"], "val": ["00"]},
+        test_split="val",
+        grid=BEVGrid(x_range=(0, 25.6), y_range=(-12.8, 12.8), resolution=0.2),
+        min_moving_points=20,
+        augment=augment,
+        **kwargs,  # type: ignore[arg-type]
+    )
+
+
+def test_frame_filter_after_augmentation(quiet_root: Path) -> None:
+    pipeline = Compose([CutPasteMotion(min_points=10, x_range=(0, 25.6), y_range=(-12.8, 12.8))])
+    plain = _quiet_datamodule(quiet_root, None)
+    plain.setup("fit")
+    assert plain.train_windows is not None
+    kept_plain, total = plain.train_windows
+    assert total == 10 and kept_plain < total  # the quiet stretch fails the filter
+
+    after = _quiet_datamodule(quiet_root, pipeline)
+    after.setup("fit")
+    assert after.train_windows is not None and after.train_windows[0] > kept_plain
+    # the class frequencies are those of the augmented windows the filter kept
+    ds = after.datasets["train"]
+    cells = np.zeros(2)
+    for k in ds.items:
+        window = pipeline(ds.index[k], np.random.default_rng([pipeline.seed, k]))
+        motion = after.encoder.encode_window(window).motion
+        assert motion is not None
+        cells += [(motion == 0).sum(), (motion == 1).sum()]
+    assert after.class_frequencies() == pytest.approx(list(cells / cells.sum()), rel=1e-9)
+    assert after.class_frequencies() != pytest.approx(plain.class_frequencies(), rel=1e-3)
+    # a kept quiet window comes out of the loader with moving cells
+    quiet = [i for i, k in enumerate(ds.items) if k not in plain.datasets["train"].items]
+    assert quiet
+    assert (ds[quiet[0]]["motion"] == 1).any()
+
+    before = _quiet_datamodule(quiet_root, pipeline, filter_after_augment=False)
+    before.setup("fit")
+    assert before.train_windows == plain.train_windows
+    # the cached filter gives the same answer
+    again = _quiet_datamodule(quiet_root, pipeline)
+    again.setup("fit")
+    assert again.train_windows == after.train_windows
+    # validation is never augmented by default
+    assert after.datasets["val"].augment is None
+
+
+def test_dataset_stream_is_reproducible(quiet_root: Path) -> None:
+    import torch
+
+    def first_samples() -> list[np.ndarray]:
+        dm = _quiet_datamodule(quiet_root, Compose([RandomRotation(30.0)], seed=3))
+        dm.setup("fit")
+        torch.manual_seed(0)
+        ds = dm.datasets["train"]
+        return [ds[i]["bev"].numpy() for i in range(2)]
+
+    a, b = first_samples(), first_samples()
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_viz_renders_before_and_after(quiet_root: Path, tmp_path: Path) -> None:
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import open_dict
+
+    from bevmtl.cli.viz import render
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
+        cfg = compose(
+            "viz",
+            overrides=[
+                f"data.root={quiet_root}",
+                "data.splits={train:['00'],val:['00'],test:['00']}",
+                "augment=cutpaste",
+                "augmented=true",
+                "windows=[6]",
+            ],
+            return_hydra_config=True,
+        )
+    HydraConfig.instance().set_config(cfg)
+    with open_dict(cfg):
+        cfg.out_dir = str(tmp_path)
+    written = render(cfg)
+    names = sorted(p.name for p in written)
+    assert "augment_00_000006.png" in names
+    assert (tmp_path / "augment_00_000006.png").stat().st_size > 10_000
+    with open_dict(cfg):
+        cfg.data.augment = None
+    with pytest.raises(ValueError, match="augmented=true needs an augmentation"):
+        render(cfg)
+
+
+def test_worker_streams_are_reproducible_and_distinct(quiet_root: Path) -> None:
+    import torch
+    from torch.utils.data import DataLoader
+
+    from bevmtl.data.datamodule import collate_windows
+
+    def batches() -> list[np.ndarray]:
+        dm = _quiet_datamodule(quiet_root, Compose([RandomRotation(30.0)], seed=3))
+        dm.setup("fit")
+        ds = dm.datasets["train"]
+        ds.items = [ds.items[0]] * 4  # one window, drawn four times by two workers
+        torch.manual_seed(0)
+        loader = DataLoader(ds, batch_size=1, num_workers=2, collate_fn=collate_windows)
+        return [b["bev"][0].numpy() for b in loader]
+
+    a, b = batches(), batches()
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a[0], a[1])  # worker 0 and worker 1 draw differently
