@@ -1,6 +1,9 @@
 # bevmtl-train: compose a data source, tasks (each with its head and losses), an optimizer,
 # a trainer, callbacks and loggers. Presets live in experiment/ (`experiment=limoseg`).
+# _self_ comes first, so that the groups and above all experiment/ presets override the keys
+# below (task_name, label, module.scheduler_interval, ...).
 defaults:
+  - _self_
   - paths: default
   - data: synthetic
   - augment: none
@@ -13,9 +16,11 @@ defaults:
   - logger: default
   - hydra: default
   - experiment: null
-  - _self_
+  - hparams_search: null
 
 task_name: train
+# a human-readable name of the run (ablation rows set one; bevmtl-report shows it)
+label: null
 seed: 42
 # true makes every op deterministic (Lightning sets torch.use_deterministic_algorithms);
 # "warn" on GPU where some kernels have no deterministic version.

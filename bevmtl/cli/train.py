@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from pathlib import Path
 from typing import Any
 
@@ -55,8 +56,11 @@ def train(cfg: DictConfig) -> dict[str, Any]:
     if not loggers:  # nothing to report learning rates to
         callbacks = [c for c in callbacks if not isinstance(c, pl.callbacks.LearningRateMonitor)]
     trainer = build(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    start = time.perf_counter()
     trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
     metrics: dict[str, Any] = {k: float(v) for k, v in trainer.callback_metrics.items()}
+    metrics["time/fit_s"] = time.perf_counter() - start
+    metrics["model/parameters"] = sum(p.numel() for p in module.model.parameters())
     best = getattr(trainer.checkpoint_callback, "best_model_path", "") or None
     if cfg.get("test_after_fit") and not trainer.fast_dev_run:
         trainer.test(module, datamodule=datamodule, ckpt_path=best or "last", weights_only=True)
@@ -79,7 +83,12 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 @hydra.main(version_base="1.3", config_path="pkg://bevmtl.conf", config_name="train")
 def main(cfg: DictConfig) -> float | None:
     metrics = train(cfg)
-    value = metrics.get(cfg.get("optimized_metric") or "")
+    name = cfg.get("optimized_metric") or ""
+    # the best checkpoint's score is the best value of the monitored metric (a sweep optimises
+    # that, not the last epoch's)
+    monitored = OmegaConf.select(cfg, "callbacks.model_checkpoint.monitor", default=None)
+    value = metrics.get("best_model_score") if monitored == name else None
+    value = metrics.get(name) if value is None else value
     return float(value) if value is not None else None
 
 

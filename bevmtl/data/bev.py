@@ -13,6 +13,10 @@ Channels (each normalised to [0, 1]; empty cells are 0):
   ``density_norm = 64`` (one point per beam of a 64-beam sensor saturates), as in BirdNet.
 * ``mean_height``, ``mean_intensity``, ``min_height``, ``occupancy`` (1 where any point) are
   available for ablations.
+* ``semantic_vehicle``, ``semantic_person``, ``semantic_two_wheeler``: 1 where the cell holds a
+  point of that semantic group, moving or not (``SEMANTIC_GROUPS``), from the scan's own labels:
+  the paper's "single encoder with semantics" ablation. These are oracle inputs (a deployed
+  model would take them from a semantic segmentation network) and need labelled scans.
 
 Cell labels (``(H, W) uint8``): 0 static, 1 moving, 255 ignore = no labelled point in the cell
 (empty, or only unlabeled/outlier points). ``label_rule="any"`` marks a cell moving if any of its
@@ -34,9 +38,23 @@ from bevmtl.data.motion import relative_transform
 from bevmtl.data.semantickitti import Window
 from bevmtl.geometry import BEVGrid
 
-__all__ = ["CHANNELS", "DEFAULT_CHANNELS", "BEVEncoder", "EncodedScan", "EncodedWindow"]
+__all__ = [
+    "CHANNELS",
+    "DEFAULT_CHANNELS",
+    "SEMANTIC_GROUPS",
+    "BEVEncoder",
+    "EncodedScan",
+    "EncodedWindow",
+]
 
 DEFAULT_CHANNELS: tuple[str, ...] = ("max_height", "max_intensity", "log_density")
+#: Raw SemanticKITTI ids of each semantic channel: static and moving ids together, so that the
+#: channel says what an object is, never whether it moves.
+SEMANTIC_GROUPS: dict[str, tuple[int, ...]] = {
+    "semantic_vehicle": (10, 13, 16, 18, 20, 252, 256, 257, 258, 259),
+    "semantic_person": (30, 254),
+    "semantic_two_wheeler": (11, 15, 31, 32, 253, 255),
+}
 CHANNELS: tuple[str, ...] = (
     "max_height",
     "max_intensity",
@@ -45,7 +63,17 @@ CHANNELS: tuple[str, ...] = (
     "mean_intensity",
     "min_height",
     "occupancy",
+    *SEMANTIC_GROUPS,
 )
+
+
+def _group_table(ids: Sequence[int]) -> npt.NDArray[np.bool_]:
+    table = np.zeros(1 << 16, dtype=bool)
+    table[list(ids)] = True
+    return table
+
+
+_GROUP_TABLES = {name: _group_table(ids) for name, ids in SEMANTIC_GROUPS.items()}
 LabelRule = Literal["any", "majority"]
 
 
@@ -138,6 +166,11 @@ class BEVEncoder:
     def num_channels(self) -> int:
         return len(self.channels)
 
+    @property
+    def needs_semantics(self) -> bool:
+        """Whether a channel is computed from the scans' semantic labels."""
+        return any(c in SEMANTIC_GROUPS for c in self.channels)
+
     # ------------------------------------------------------------------ points -> cells
 
     def cell_index(self, points: npt.NDArray[np.floating]) -> npt.NDArray[np.int64]:
@@ -149,6 +182,7 @@ class BEVEncoder:
         points: npt.NDArray[np.floating],
         transform: npt.NDArray[np.float64] | None = None,
         out: npt.NDArray[np.float32] | None = None,
+        semantic: npt.NDArray[np.uint16] | None = None,
     ) -> EncodedScan:
         """Rasterise one scan into ``(C, H, W)`` channels.
 
@@ -159,20 +193,32 @@ class BEVEncoder:
                 result as ``encode(compensate(points, T_k, T_t))`` without materialising the
                 compensated points.
             out: optional ``(C, H, W) float32`` buffer to write into (it is overwritten).
+            semantic: ``(N,) uint16`` raw semantic ids, needed by the ``semantic_*`` channels.
         """
         out = _zeroed(out, (self.num_channels, *self.grid.shape))
-        return self._rasterise(points, transform, out)
+        return self._rasterise(points, transform, out, semantic)
 
     def _rasterise(
         self,
         points: npt.NDArray[np.floating],
         transform: npt.NDArray[np.float64] | None,
         out: npt.NDArray[np.float32],
+        semantic: npt.NDArray[np.uint16] | None = None,
     ) -> EncodedScan:
         """``encode`` into ``out (C, H, W)``, which must be all zeros."""
         pts = np.asarray(points)
         if pts.ndim != 2 or pts.shape[1] < 4:
             raise ValueError(f"points must have shape (N, 4) (x, y, z, remission), got {pts.shape}")
+        if self.needs_semantics and (semantic is None or len(semantic) != len(pts)):
+            raise ValueError(
+                f"BEVEncoder.channels {list(self.channels)} include semantic channels, which need "
+                "the scan's semantic labels (a labels/ folder); "
+                + (
+                    "none given"
+                    if semantic is None
+                    else f"got {len(semantic)} for {len(pts)} points"
+                )
+            )
         sel, idx, z = self.grid.locate(pts, transform)
         n_cells = self.grid.num_cells
         z0, z1 = self.grid.z_range
@@ -219,6 +265,9 @@ class BEVEncoder:
             elif name == "occupancy":
                 _, occ = counts()
                 row[occ] = 1.0
+            elif name in _GROUP_TABLES:
+                assert semantic is not None
+                row[idx[_GROUP_TABLES[name][semantic[sel]]]] = 1.0
         return EncodedScan(out, sel, idx, len(pts))
 
     # ------------------------------------------------------------------ labels -> cells
@@ -287,7 +336,7 @@ class BEVEncoder:
             rel = relative_transform(window.poses[k], pose_t) if compensate and k else None
             if rel is not None and np.allclose(rel, np.eye(4), rtol=0.0, atol=1e-12):
                 rel = None
-            scans[key] = self._rasterise(frame.points, rel, bev[k])
+            scans[key] = self._rasterise(frame.points, rel, bev[k], frame.semantic)
             first[key] = k
         current = scans[id(window.frames[0])]
         motion = point_motion = None

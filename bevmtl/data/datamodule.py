@@ -77,9 +77,9 @@ class WindowDataset(Dataset[dict[str, Any]]):
         min_moving_points: with ``augment``, a draw whose frame t has fewer moving points is
             redrawn up to ``redraws`` times (the frame filter after augmentation).
 
-    Random streams: one ``numpy`` generator per process, seeded from ``augment.seed`` and the
-    data-loader worker's torch seed (which ``seed_everything`` and the epoch determine), so a
-    run is reproducible and workers draw different augmentations.
+    Random streams: one ``numpy`` generator per process, seeded from ``augment.seed``, the
+    data-loader worker's torch seed (which ``seed_everything`` and the epoch determine) and the
+    DDP rank, so a run is reproducible and workers and ranks draw different augmentations.
     """
 
     def __init__(
@@ -111,7 +111,9 @@ class WindowDataset(Dataset[dict[str, Any]]):
         key = (info.id, info.seed) if info is not None else (-1, torch.initial_seed())
         if self._rng is None or self._rng_key != key:
             seed = int(getattr(self.augment, "seed", 0))
-            self._rng = np.random.default_rng([seed, key[1] % (1 << 63), key[0] + 1])
+            dist = torch.distributed
+            rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+            self._rng = np.random.default_rng([seed, key[1] % (1 << 63), key[0] + 1, rank])
             self._rng_key = key
         return self._rng
 
