@@ -56,7 +56,8 @@ def test_default_channels_hand_computed():
 
 def test_all_channels_in_range_and_order():
     enc = BEVEncoder(grid=GRID, channels=list(reversed(CHANNELS)))
-    bev = enc.encode(cell_points()).bev
+    pts = cell_points()
+    bev = enc.encode(pts, semantic=np.full(len(pts), 10, dtype=np.uint16)).bev
     by_name = dict(zip(reversed(CHANNELS), bev, strict=True))
     assert by_name["occupancy"].sum() == 3
     assert by_name["mean_height"][0, 0] == pytest.approx((1.0 + 2.0 + 3.0) / 3 / 4)
@@ -200,3 +201,36 @@ def test_unlabelled_window_has_no_labels():
     frames = tuple(Frame(f.points, None, None) for f in win.frames)
     out = BEVEncoder().encode_window(Window("00", win.frame_ids, frames, win.poses, win.padded))
     assert out.motion is None and out.point_motion is None
+
+
+def test_semantic_channels_hand_computed():
+    """Group masks from raw ids: a parked and a moving car both light the vehicle channel."""
+    grid = BEVGrid(x_range=(0, 4), y_range=(-2, 2), z_range=(-2, 2), resolution=1.0)
+    enc = BEVEncoder(
+        grid=grid,
+        channels=("occupancy", "semantic_vehicle", "semantic_person", "semantic_two_wheeler"),
+    )
+    pts = np.array(
+        [
+            [0.5, -1.5, 0, 0],
+            [1.5, -0.5, 0, 0],
+            [2.5, 0.5, 0, 0],
+            [3.5, 1.5, 0, 0],
+            [0.5, 1.5, 0, 0],
+        ],
+        dtype=np.float32,
+    )
+    sem = np.array(
+        [10, 252, 254, 253, 40], dtype=np.uint16
+    )  # car, moving car, person, cyclist, road
+    bev = enc.encode(pts, semantic=sem).bev
+    occupied = np.zeros((4, 4))
+    occupied[[0, 1, 2, 3, 0], [0, 1, 2, 3, 3]] = 1
+    np.testing.assert_array_equal(bev[0], occupied)
+    vehicle = np.zeros((4, 4))
+    vehicle[[0, 1], [0, 1]] = 1
+    np.testing.assert_array_equal(bev[1], vehicle)
+    assert bev[2].sum() == 1 and bev[2, 2, 2] == 1
+    assert bev[3].sum() == 1 and bev[3, 3, 3] == 1
+    with pytest.raises(ValueError, match="semantic labels"):
+        enc.encode(pts)
