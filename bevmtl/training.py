@@ -113,7 +113,8 @@ class BEVMTLModule(pl.LightningModule):
             self.log_dict(logs, on_step=stage == "train", on_epoch=True, batch_size=batch_size)
             if stage != "train" or getattr(task, "metrics_on_train", True):
                 task.update_metrics(stage, out, targets)
-                for metric_name, metric in task.metrics[stage].items():
+                stage_metrics = task.metrics[stage] if getattr(task, "metrics", None) else {}
+                for metric_name, metric in stage_metrics.items():
                     self.log(
                         f"{stage}/{name}/{metric_name}",
                         metric,
@@ -133,6 +134,32 @@ class BEVMTLModule(pl.LightningModule):
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         return self._step(batch, "train")
+
+    def _log_summaries(self, stage: str) -> None:
+        """Compute, log and reset the dict-valued epoch metrics of every task (detection AP).
+
+        Every rank calls this (``compute`` synchronises the metric states across DDP ranks),
+        so each logs the same values: no ``sync_dist`` needed.
+        """
+        for name, task in self.model.named_tasks():
+            summaries = getattr(task, "summary_metrics", None)
+            if summaries is None or stage not in summaries:
+                continue
+            for metric in summaries[stage].values():
+                if not getattr(metric, "update_called", True):
+                    continue
+                values = metric.compute()
+                self.log_dict({f"{stage}/{name}/{k}": v for k, v in values.items()})
+                metric.reset()
+
+    def on_train_epoch_end(self) -> None:
+        self._log_summaries("train")
+
+    def on_validation_epoch_end(self) -> None:
+        self._log_summaries("val")
+
+    def on_test_epoch_end(self) -> None:
+        self._log_summaries("test")
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
         self._step(batch, "val")

@@ -12,11 +12,12 @@ from importlib import import_module
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from .detection import KeypointDetectionTask
     from .motion import MotionSegTask
 
-__all__ = ["MotionSegTask"]
+__all__ = ["KeypointDetectionTask", "MotionSegTask"]
 
-_LAZY = {"MotionSegTask": ".motion"}
+_LAZY = {"KeypointDetectionTask": ".detection", "MotionSegTask": ".motion"}
 
 
 def __getattr__(name: str) -> Any:

@@ -15,6 +15,17 @@ thread, so the figures are single-core ones.
 after ``--``) and prints parameters, FP32 size, GMAC per inference at the configured grid,
 batch-1 CPU latency with 1 and 2 threads (eager, NCHW and channels-last), training samples/s,
 and data-loader samples/s measured on its own.
+
+``export`` exports a checkpoint (``conf/export.yaml``; overrides as for ``bevmtl-export``) into a
+temporary folder (or ``--out``) and prints the paper's Table 3 for this machine: every variant
+(FP32 PyTorch, FP32/FP16/INT8 onnxruntime, TensorRT and CUDA PyTorch where present) with its
+validation IoU, batch-1 latency (median / p90, ``--threads`` CPU threads) and size; with
+``--stream-sequence`` also the end-to-end streaming frames per second of each onnxruntime
+variant (reading, preprocessing, network, decoding):
+
+    bevmtl-bench export ckpt_path=outputs/main/checkpoints/last.ckpt export=cpu \
+        data.grid.x_range=[0,25.6] data.grid.y_range=[-9.6,9.6] data.grid.resolution=0.2 \
+        --threads 2 --stream-sequence data/synthetic/sequences/16
 """
 
 from __future__ import annotations
@@ -189,6 +200,53 @@ def bench_model(overrides: list[str], repeat: int, train_steps: int, loader_batc
         print(f"  data loader ({workers} workers, cache={dm.cache}): {rate:.1f} samples/s")
 
 
+def bench_export(
+    overrides: list[str],
+    out: Path | None,
+    threads: int,
+    repeat: int,
+    eval_windows: int | None,
+    stream_sequence: Path | None,
+    stream_scans: int,
+) -> None:
+    """Export a checkpoint and print the Table-3-style comparison (and streaming rates)."""
+    from hydra import compose, initialize_config_module
+
+    from bevmtl.cli.export import run_export
+
+    with tempfile.TemporaryDirectory(prefix="bevmtl-bench-export-") as tmp:
+        folder = out or Path(tmp)
+        extra = [
+            f"paths.output_dir={folder}",
+            f"options.threads={threads}",
+            f"options.latency_repeat={repeat}",
+        ]
+        if eval_windows is not None:
+            extra.append(f"options.eval_windows={eval_windows}")
+        with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
+            cfg = compose("export", overrides=[*extra, *overrides])
+        print(f"bevmtl-bench export: {os.cpu_count()} CPUs visible, {threads} thread(s)")
+        result = run_export(cfg)
+        if stream_sequence is None:
+            return
+        from bevmtl.data.semantickitti import read_scan
+        from bevmtl.infer import StreamingSegmenter
+
+        seq = SemanticKITTISequence(stream_sequence)
+        n = min(len(seq), stream_scans)
+        print(f"streaming {n} scans of {seq.path} (read + preprocess + network + decode):")
+        for precision in result.manifest["variants"]:
+            seg = StreamingSegmenter.from_export(folder, precision=precision, threads=threads)
+            times = []
+            for i in range(n):
+                t0 = time.perf_counter()
+                seg.step(read_scan(seq.scan_path(i)), seq.poses[i])
+                times.append(time.perf_counter() - t0)
+            steady = times[1:] or times
+            med = statistics.median(steady)
+            print(f"  {precision:<9s} {1 / med:6.1f} frames/s (median {1e3 * med:.1f} ms per scan)")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bevmtl-bench", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what")
@@ -206,7 +264,26 @@ def main(argv: list[str] | None = None) -> int:
     model.add_argument("--train-steps", type=int, default=3)
     model.add_argument("--loader-batches", type=int, default=5)
     model.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. experiment=quickstart")
+    exp = sub.add_parser("export", help="Table 3: every exported variant's IoU, latency, size")
+    exp.add_argument("--threads", type=int, default=2, help="CPU threads per inference")
+    exp.add_argument("--repeat", type=int, default=30, help="timed calls per variant")
+    exp.add_argument("--eval-windows", type=int, default=None, help="validation windows scored")
+    exp.add_argument("--out", type=Path, default=None, help="keep the export in this folder")
+    exp.add_argument("--stream-sequence", type=Path, default=None, help="sequence to stream")
+    exp.add_argument("--stream-scans", type=int, default=30)
+    exp.add_argument("overrides", nargs="*", help="Hydra overrides of conf/export.yaml")
     args = ap.parse_args(argv if argv is not None else None)
+    if args.what == "export":
+        bench_export(
+            args.overrides,
+            args.out,
+            args.threads,
+            args.repeat,
+            args.eval_windows,
+            args.stream_sequence,
+            args.stream_scans,
+        )
+        return 0
     if args.what == "model":
         bench_model(args.overrides, args.repeat, args.train_steps, args.loader_batches)
         return 0

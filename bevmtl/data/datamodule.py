@@ -6,6 +6,9 @@ A sample is a plain dict (DESIGN.md §3):
 * ``motion``: ``(H, W) int64`` cell labels 0/1/255 (only when the sequence has labels);
 * ``point_cells``: ``(N,) int64`` cell of each point of frame t, ``-1`` outside the grid;
 * ``point_motion``: ``(N,) uint8`` per-point class 0/1/255 (only with labels);
+* ``boxes``: ``(M, 7) float32`` objects of frame t (x, y, z, l, w, h, yaw; its LiDAR frame,
+  metres, radians) and ``box_labels``: ``(M,) int64`` class index, when boxes are asked for
+  (``box_classes``) and the window has a source of them (``BoxSpec``);
 * ``meta``: ``{"sequence", "frame", "padded", "num_points"}``.
 
 The training split keeps only windows whose frame t has at least ``min_moving_points`` moving
@@ -27,6 +30,7 @@ import json
 import logging
 import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +41,7 @@ from torch.utils.data import DataLoader, Dataset, get_worker_info
 
 from bevmtl.data.augment import moving_points
 from bevmtl.data.bev import DEFAULT_CHANNELS, BEVEncoder, LabelRule
+from bevmtl.data.boxes import Boxes
 from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
 from bevmtl.data.semantickitti import (
     SPLITS,
@@ -48,12 +53,61 @@ from bevmtl.data.semantickitti import (
 from bevmtl.fileio import atomic_path, atomic_write_text
 from bevmtl.geometry import BEVGrid
 
-__all__ = ["BEVDataModule", "WindowDataset", "collate_windows"]
+__all__ = ["BEVDataModule", "BoxSpec", "WindowDataset", "collate_windows"]
 
 log = logging.getLogger(__name__)
 
 #: An augmentation: ``(window, rng) -> window`` (``bevmtl.data.augment.Compose``).
 Transform = Callable[[Window, np.random.Generator], Window]
+
+
+@dataclass(frozen=True)
+class BoxSpec:
+    """Which objects become detection labels, and where they come from.
+
+    Args:
+        classes: class names in label order; objects of other classes are left out.
+        source: ``"files"`` (the sequence's ``boxes/`` files, carried through augmentation),
+            ``"instances"`` (boxes fitted to frame t's instance labels,
+            ``bevmtl.data.boxfit.fit_instance_boxes``), or ``"auto"``: files where the sequence
+            has them, else instances where it has labels.
+        min_points: objects with fewer points in frame t are left out (unseen ones).
+    """
+
+    classes: tuple[str, ...]
+    source: str = "auto"
+    min_points: int = 5
+
+    def __post_init__(self) -> None:
+        if self.source not in ("auto", "files", "instances"):
+            raise ValueError(
+                f"data.box_source must be auto, files or instances, got {self.source!r}"
+            )
+        if not self.classes:
+            raise ValueError("data.box_classes is empty")
+
+    def boxes(self, window: Window) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(boxes (M, 7) float32, labels (M,) int64)`` of frame t, or None without a source."""
+        found: Boxes | None = None
+        if self.source in ("auto", "files"):
+            found = window.boxes
+        frame = window.frames[0]
+        if found is None and self.source in ("auto", "instances"):
+            if frame.semantic is None or frame.instance is None:
+                return None
+            from bevmtl.data.boxfit import fit_instance_boxes
+
+            found = fit_instance_boxes(
+                frame.points, frame.semantic, frame.instance, min_points=self.min_points
+            )
+        if found is None:
+            return None
+        names = [str(n) for n in found.names]
+        keep = np.array([n in self.classes for n in names], dtype=bool) & (
+            found.num_points >= self.min_points
+        )
+        labels = np.array([self.classes.index(n) for n, k in zip(names, keep, strict=True) if k])
+        return found.boxes[keep].astype(np.float32), labels.astype(np.int64).reshape(-1)
 
 
 def _fingerprint(*parts: object) -> str:
@@ -76,6 +130,7 @@ class WindowDataset(Dataset[dict[str, Any]]):
             only used without augmentation.
         min_moving_points: with ``augment``, a draw whose frame t has fewer moving points is
             redrawn up to ``redraws`` times (the frame filter after augmentation).
+        box_spec: detection labels to add to each sample (``BoxSpec``), or None.
 
     Random streams: one ``numpy`` generator per process, seeded from ``augment.seed``, the
     data-loader worker's torch seed (which ``seed_everything`` and the epoch determine) and the
@@ -92,8 +147,10 @@ class WindowDataset(Dataset[dict[str, Any]]):
         cache_dir: str | os.PathLike[str] | None = None,
         min_moving_points: int = 0,
         redraws: int = 3,
+        box_spec: BoxSpec | None = None,
     ) -> None:
         self.index = index
+        self.box_spec = box_spec
         self.encoder = encoder
         self.label_map = label_map
         self.items = list(range(len(index))) if items is None else list(items)
@@ -158,6 +215,9 @@ class WindowDataset(Dataset[dict[str, Any]]):
             if enc.motion is not None and enc.point_motion is not None:
                 arrays["motion"] = enc.motion
                 arrays["point_motion"] = enc.point_motion
+            found = self.box_spec.boxes(window) if self.box_spec is not None else None
+            if found is not None:
+                arrays["boxes"], arrays["box_labels"] = found
             if path is not None:
                 with atomic_path(path, suffix=".npz") as tmp:
                     np.savez(tmp, **arrays)
@@ -174,6 +234,9 @@ class WindowDataset(Dataset[dict[str, Any]]):
         if "motion" in arrays:
             sample["motion"] = torch.from_numpy(arrays["motion"].astype(np.int64))
             sample["point_motion"] = torch.from_numpy(arrays["point_motion"])
+        if "boxes" in arrays:
+            sample["boxes"] = torch.from_numpy(arrays["boxes"].reshape(-1, 7))
+            sample["box_labels"] = torch.from_numpy(arrays["box_labels"].reshape(-1))
         return sample
 
 
@@ -182,7 +245,8 @@ def collate_windows(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
     Samples without motion labels get an all-ignore (255) label map, and ``has_motion (B,)``
     says which samples carry labels, so mixed batches work. ``motion`` is absent when no sample
-    has labels.
+    has labels. Likewise objects are padded to ``boxes (B, M, 7)``, ``box_labels (B, M)`` (-1
+    pad) and ``box_mask (B, M)``, with ``has_boxes (B,)``; absent when no sample has boxes.
     """
     if not samples:
         raise ValueError("cannot collate an empty list of samples")
@@ -202,6 +266,20 @@ def collate_windows(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             for s in samples
         ]
         batch["has_motion"] = has
+    with_boxes = [("boxes" in s) for s in samples]
+    if any(with_boxes):
+        m = max(len(s["boxes"]) for s in samples if "boxes" in s)
+        b = len(samples)
+        boxes = torch.zeros((b, m, 7), dtype=torch.float32)
+        labels = torch.full((b, m), -1, dtype=torch.int64)
+        for i, s in enumerate(samples):
+            if "boxes" in s:
+                n = len(s["boxes"])
+                boxes[i, :n] = s["boxes"]
+                labels[i, :n] = s["box_labels"]
+        batch["boxes"], batch["box_labels"] = boxes, labels
+        batch["box_mask"] = labels >= 0
+        batch["has_boxes"] = torch.tensor(with_boxes)
     return batch
 
 
@@ -232,6 +310,9 @@ class BEVDataModule(pl.LightningDataModule):
         class_frequencies: explicit ``[f_static, f_moving]`` instead of measuring them.
         cache_dir: where the caches go (default ``<root>/.bevmtl_cache``; set it for read-only
             data).
+        box_classes: detection classes to put in the samples (``boxes``, ``box_labels``), or
+            None for no detection labels (the detection task config fills it in).
+        box_source / min_box_points: see ``BoxSpec``.
     """
 
     def __init__(
@@ -259,8 +340,14 @@ class BEVDataModule(pl.LightningDataModule):
         cache_dir: str | None = None,
         augment_splits: Sequence[str] = ("train",),
         filter_after_augment: bool = True,
+        box_classes: Sequence[str] | None = None,
+        box_source: str = "auto",
+        min_box_points: int = 5,
     ) -> None:
         super().__init__()
+        self.box_spec = (
+            BoxSpec(tuple(box_classes), box_source, min_box_points) if box_classes else None
+        )
         if num_frames < 1:
             raise ValueError(f"data.num_frames must be >= 1, got {num_frames}")
         if min_moving_points < 0:
@@ -468,10 +555,18 @@ class BEVDataModule(pl.LightningDataModule):
                 self.num_frames,
                 self.poses_file,
                 hashlib.sha256(self.label_map.table.tobytes()).hexdigest(),
+                repr(self.box_spec),
             )
             cache = self._cache_root() / f"bev_{fp}"
         return WindowDataset(
-            index, self.encoder, self.label_map, items, augment, cache, min_moving_points
+            index,
+            self.encoder,
+            self.label_map,
+            items,
+            augment,
+            cache,
+            min_moving_points,
+            box_spec=self.box_spec,
         )
 
     # ------------------------------------------------------------------ class frequencies

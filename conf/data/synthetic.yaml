@@ -38,3 +38,9 @@ augment: null
 augment_splits: [train]
 # the frame filter counts moving points after augmentation (false: on the raw labels, before)
 filter_after_augment: true
+# detection labels: the classes of the detection task when it is selected (else none), from
+# the boxes files (synthetic), else fitted to instances (SemanticKITTI); objects with fewer
+# points in frame t are left out
+box_classes: ${oc.select:tasks.detection.classes,null}
+box_source: auto
+min_box_points: 5

@@ -17,8 +17,9 @@ head:
   residual: mul
   single_encoder: false
   joint_features: true
-  current_channels: null
+  # with a shared backbone, its enc1..enc3 are the current frame's encoder (widths from it)
+  current_channels: ${take:${oc.select:backbone.widths,null},3}
   prior_prob: 0.02
 loss_weights: null
-use_backbone_encoder: false
+use_backbone_encoder: ${not_null:${backbone}}
 metrics_on_train: true

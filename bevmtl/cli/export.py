@@ -1,0 +1,55 @@
+"""``bevmtl-export``: a checkpoint -> what a Jetson (or a CPU) needs to run it.
+
+    bevmtl-export ckpt_path=outputs/train/<run>/checkpoints/best-epoch011.ckpt
+    bevmtl-export ckpt_path=... export=jetson_orin out_dir=outputs/export/orin
+    bevmtl-export ckpt_path=... export=cpu options.calibration_windows=128
+    bevmtl-export ckpt_path=outputs/main/checkpoints/last.ckpt \\
+        data.grid.x_range=[0,25.6] data.grid.y_range=[-9.6,9.6] data.grid.resolution=0.2
+
+The model is rebuilt from the checkpoint's stored config; the data config is composed as for
+training and must match the checkpoint's grid, channels and T (``CheckpointError`` otherwise).
+Writes into ``out_dir``: ``model_fp32.onnx`` (+ ``model_fp16.onnx``, ``model_int8.onnx``,
+``model_int8_cpu.onnx`` as the target asks), ``build_engine.sh`` for a Jetson target, TensorRT
+``.plan`` files where TensorRT and a CUDA GPU are present, ``evaluation.md``/``.json`` (every
+variant on the validation split: IoU, latency, size) and ``manifest.json``; prints the table.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import hydra
+from omegaconf import DictConfig
+
+from bevmtl.config import build, register_resolvers
+
+log = logging.getLogger("bevmtl.export")
+
+__all__ = ["main", "run_export"]
+
+
+def run_export(cfg: DictConfig) -> Any:
+    """Run the export described by ``cfg`` (``conf/export.yaml``); returns the ``ExportResult``."""
+    from bevmtl.export.pipeline import export_checkpoint
+
+    datamodule = build(cfg.data)
+    target = build(cfg.export)
+    options = build(cfg.options)
+    result = export_checkpoint(cfg.ckpt_path, datamodule, cfg.out_dir, target, options)
+    for name, path in sorted(result.files.items()):
+        log.info("wrote %s: %s", name, path)
+    if result.table:
+        print(result.table)
+    return result
+
+
+@hydra.main(version_base="1.3", config_path="pkg://bevmtl.conf", config_name="export")
+def main(cfg: DictConfig) -> None:
+    run_export(cfg)
+
+
+register_resolvers()
+
+if __name__ == "__main__":
+    main()

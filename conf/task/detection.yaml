@@ -1,0 +1,25 @@
+# @package tasks.detection
+# BEVDetNet keypoint detection on the shared backbone's stride-1 features (needs a backbone:
+# backbone=bevdetnet, set by experiment=bevdetnet / multitask). The data configs read
+# tasks.detection.classes to put boxes of these classes into the samples.
+_target_: bevmtl.tasks.KeypointDetectionTask
+head:
+  _target_: bevmtl.heads.KeypointHead
+  in_channels: ${last_or:${backbone.decoder_widths},${backbone.stem_channels}}
+  num_classes: ${len:${tasks.detection.classes}}
+  hidden_channels: 64
+  num_yaw_bins: 8
+  prior_prob: 0.01
+grid: ${data.grid}
+classes: [car, pedestrian, cyclist]
+loss_weights: null
+min_radius: 1
+gaussian_overlap: 0.1
+top_k: 50
+score_threshold: 0.1
+nms_kernel: 3
+feature_key: out
+center_thresholds: [0.5, 1.0, 2.0, 4.0]
+iou_classes: [car]
+iou_thresholds: [0.5, 0.7]
+metrics_on_train: false

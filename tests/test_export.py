@@ -1,0 +1,459 @@
+"""The export hook: ONNX + parity, FP16 and INT8 QDQ variants, manifest, build scripts, the
+callback, TensorRT where it exists, and the errors bad input gets.
+
+One tiny LiMoSeg model is fitted once per session on the tiny synthetic dataset (training and
+validation windows, so that its validation IoU is far from 0 and 1 and the INT8 comparison
+means something), saved as a bevmtl checkpoint, and exported once per module through
+``bevmtl-export``'s Hydra config.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import numpy_helper
+from test_training import TINY, _compose, _tiny_datamodule, _train_cfg
+
+from bevmtl.export.manifest import read_manifest, sha256_file
+
+_TRAINED: dict[str, Path] = {}
+
+
+def trained_checkpoint(root: Path, base: Path, steps: int = 80) -> Path:
+    """A bevmtl checkpoint of the ``TINY`` model fitted on every window of ``root`` (cached)."""
+    if str(root) in _TRAINED:
+        return _TRAINED[str(root)]
+    torch.manual_seed(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: a second thread only waits on a busy machine
+    try:
+        return _fit(root, base, steps)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _fit(root: Path, base: Path, steps: int) -> Path:
+    from bevmtl.cli.train import build_system
+    from bevmtl.data.datamodule import collate_windows
+
+    dm, module = build_system(_train_cfg(root, base / "run"))
+    dm.setup("fit")
+    samples = [dm.datasets[s][i] for s in ("train", "val") for i in range(len(dm.datasets[s]))]
+    task = module.model.tasks["motion"]
+    task.set_class_frequencies(dm.class_frequencies())
+    opt = torch.optim.AdamW(module.model.parameters(), lr=5e-3)
+    gen = torch.Generator().manual_seed(0)
+    module.model.train()
+    for _ in range(steps):
+        pick = torch.randperm(len(samples), generator=gen)[:4].tolist()
+        batch = collate_windows([samples[i] for i in pick])
+        loss = sum(task.loss(module.model(batch)["motion"], task.build_targets(batch)).values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    path = base / "tiny.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
+    _TRAINED[str(root)] = path
+    return path
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread() -> Any:
+    """Tiny tensors: a second intra-op thread only waits when the machine is busy."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="session")
+def tiny_ckpt(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return trained_checkpoint(tiny_root, tmp_path_factory.mktemp("trained"))
+
+
+def export_cfg(root: Path, ckpt: Path, out: Path, *extra: str) -> Any:
+    """``conf/export.yaml`` composed for the tiny data, fast settings."""
+    return _compose(
+        "export",
+        [
+            f"data.root={root}",
+            *TINY[:6],
+            f"ckpt_path={ckpt}",
+            "options.calibration_windows=6",
+            "options.parity_windows=3",
+            "options.latency_repeat=2",
+            "options.threads=1",
+            *extra,
+        ],
+        out,
+    )
+
+
+@pytest.fixture(scope="module")
+def exported(tiny_root: Path, tiny_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """``bevmtl-export`` of the tiny model for the Orin target with every precision."""
+    from bevmtl.cli.export import run_export
+
+    out = tmp_path_factory.mktemp("export")
+    cfg = export_cfg(
+        tiny_root,
+        tiny_ckpt,
+        out,
+        "export=jetson_orin",
+        "export.precisions=[fp32,fp16,int8,int8_cpu]",
+    )
+    return run_export(cfg)
+
+
+def _val_windows(root: Path) -> list[dict[str, Any]]:
+    ds = _tiny_datamodule(root).dataset("val")
+    return [ds[i] for i in range(len(ds))]
+
+
+def test_fp32_onnx_matches_pytorch_on_onnxruntime(exported: Any, tiny_root: Path) -> None:
+    from bevmtl.cli.eval import load_model
+    from bevmtl.export import OrtBackend
+
+    path = exported.files["fp32"]
+    assert sorted(p.name for p in path.parent.iterdir() if "model_fp32" in p.name) == [
+        "model_fp32.onnx"
+    ]  # one self-contained file, no external-data sidecar
+    model = onnx.load(str(path))
+    onnx.checker.check_model(model, full_check=True)
+    assert model.ir_version == 8
+    assert [(o.domain, o.version) for o in model.opset_import] == [("", 17)]
+    shapes = {
+        v.name: [d.dim_value for d in v.type.tensor_type.shape.dim]
+        for v in (*model.graph.input, *model.graph.output)
+    }
+    assert shapes == {
+        "bev_t0": [1, 3, 64, 64],
+        "bev_t1": [1, 3, 64, 64],
+        "bev_t2": [1, 3, 64, 64],
+        "motion_logits": [1, 2, 64, 64],
+    }
+    torch_model, _ = load_model(exported.manifest["checkpoint"])
+    ort = OrtBackend(path)
+    worst = 0.0
+    for sample in _val_windows(tiny_root):
+        with torch.no_grad():
+            ref = torch_model({"bev": sample["bev"][None]})["motion"]["logits"].numpy()
+        got = ort.run(sample["bev"])["motion_logits"]
+        worst = max(worst, float(np.abs(got - ref).max()))
+        assert (got.argmax(1) == ref.argmax(1)).all()
+    assert worst <= 1e-4
+    report = exported.manifest["reports"]["parity"]["onnxruntime_fp32"]
+    assert report["max_abs_diff"] <= 1e-4 and report["mask_agreement"] == 1.0
+
+
+def test_int8_qdq_is_symmetric_and_close_to_fp32(exported: Any) -> None:
+    rows = {r.name: r for r in exported.rows}
+    fp32 = rows["FP32 onnxruntime (CPU)"].metrics
+    assert 0.2 < fp32["bev_iou"] < 0.999, "the tiny model must not be degenerate"
+    for name in ("INT8 (TensorRT QDQ) onnxruntime (CPU)", "INT8-CPU onnxruntime (CPU)"):
+        m = rows[name].metrics
+        assert abs(m["bev_iou"] - fp32["bev_iou"]) <= 0.02, name
+        assert m["mask_agreement"] >= 0.97, name
+        assert rows[name].size_mb < rows["FP32 onnxruntime (CPU)"].size_mb
+
+    model = onnx.load(str(exported.files["int8"]))
+    init = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    quant = [n for n in model.graph.node if n.op_type == "QuantizeLinear"]
+    assert quant
+    for n in quant:  # activations: int8, zero point 0 (TensorRT's explicit quantization)
+        zp = init[n.input[2]]
+        assert zp.dtype == np.int8 and not zp.any()
+    weights = [
+        n for n in model.graph.node if n.op_type == "DequantizeLinear" and n.input[0] in init
+    ]
+    assert any(init[n.input[1]].size > 1 for n in weights)  # per-channel weight scales
+    assert all(init[n.input[0]].dtype == np.int8 for n in weights)
+    kept = exported.manifest["variants"]["int8"]["quantization"]["kept_float"]
+    producers = {o: n for n in model.graph.node for o in n.output}
+    convs = {n.name: n for n in model.graph.node if n.op_type == "Conv"}
+    assert kept and set(kept) <= set(convs)
+    for name in kept:  # kept-float convolutions read float weights
+        assert convs[name].input[1] not in producers or (
+            producers[convs[name].input[1]].op_type != "DequantizeLinear"
+        )
+
+
+def test_manifest_records_what_deployment_needs(exported: Any, tiny_ckpt: Path) -> None:
+    out = exported.out_dir
+    m = read_manifest(out)
+    assert m == {**exported.manifest, "_path": str(out / "manifest.json")}
+    assert m["grid"]["x_range"] == [0.0, 12.8] and m["grid"]["shape"] == [64, 64]
+    assert m["grid"]["resolution"] == 0.2
+    assert [c["name"] for c in m["channels"]] == ["max_height", "max_intensity", "log_density"]
+    assert m["channels"][0]["z_min"] == -2.73 and m["channels"][2]["density_norm"] == 64.0
+    assert m["num_frames"] == 3 and m["frame_order"] == ["t", "t-1", "t-2"]
+    assert [(i["name"], i["shape"]) for i in m["inputs"]] == [
+        (f"bev_t{k}", [1, 3, 64, 64]) for k in range(3)
+    ]
+    (output,) = m["outputs"]
+    assert output["name"] == "motion_logits" and output["shape"] == [1, 2, 64, 64]
+    assert output["classes"] == ["static", "moving"]
+    assert output["raw_ids"] == {"static": 9, "moving": 251}
+    assert (m["opset"], m["ir_version"], m["exporter"]) == (17, 8, "torchscript")
+    assert m["libraries"]["onnx"] == onnx.__version__ and m["libraries"]["torch"]
+    assert m["checkpoint_sha256"] == sha256_file(tiny_ckpt)
+    assert m["target"]["name"] == "jetson_orin"
+    assert set(m["variants"]) == {"fp32", "fp16", "int8", "int8_cpu"}
+    for v in m["variants"].values():
+        assert v["sha256"] == sha256_file(out / v["file"])
+    rows = json.loads((out / "evaluation.json").read_text())
+    assert [r["name"] for r in rows] == [r["name"] for r in m["reports"]["evaluation"]]
+    assert (out / "evaluation.md").read_text().count("\n|") >= 5
+
+
+def test_fp16_onnx_is_float16_inside_with_float32_io(exported: Any) -> None:
+    model = onnx.load(str(exported.files["fp16"]))
+    onnx.checker.check_model(model, full_check=True)
+    types = {numpy_helper.to_array(t).dtype.name for t in model.graph.initializer}
+    assert "float16" in types and "float32" not in types
+    elem = {v.type.tensor_type.elem_type for v in (*model.graph.input, *model.graph.output)}
+    assert elem == {onnx.TensorProto.FLOAT}
+    parity = exported.manifest["reports"]["parity"]["onnxruntime_fp16"]
+    assert parity["mask_agreement"] >= 0.99 and parity["max_abs_diff"] < 0.1
+
+
+def _fake_trtexec(tmp_path: Path) -> tuple[Path, Path]:
+    log = tmp_path / "calls.txt"
+    tool = tmp_path / "trtexec"
+    tool.write_text(f'#!/usr/bin/env bash\necho "$*" >> {log}\n')
+    tool.chmod(tool.stat().st_mode | stat.S_IEXEC)
+    return tool, log
+
+
+def _run_script(script: Path, tool: Path, version: str, **env: str) -> list[str]:
+    log = tool.parent / "calls.txt"
+    log.unlink(missing_ok=True)
+    environ = {**os.environ, "TRTEXEC": str(tool), "TRT_VERSION": version, **env}
+    subprocess.run(["bash", str(script)], check=True, capture_output=True, env=environ)
+    return log.read_text().splitlines()
+
+
+@pytest.mark.parametrize("name", ["jetson_xavier", "jetson_orin", "cpu"])
+def test_build_engine_script_per_target(name: str, tmp_path: Path) -> None:
+    from bevmtl.config import build
+    from bevmtl.export.target import build_script
+
+    target = build(_compose("export", ["ckpt_path=x", f"export={name}"], tmp_path).export)
+    files = {"fp32": "model_fp32.onnx", "fp16": "model_fp16.onnx", "int8": "model_int8.onnx"}
+    if name == "cpu":
+        assert not target.engine
+        with pytest.raises(ValueError, match="runs no TensorRT engine"):
+            build_script(target, files)
+        return
+    script = tmp_path / "build_engine.sh"
+    script.write_text(build_script(target, files))
+    tool, _ = _fake_trtexec(tmp_path)
+    ws = "--memPoolSize=workspace:1024"
+    weak = [
+        f"--onnx=model_fp32.onnx --saveEngine=model_fp32.plan {ws}",
+        f"--onnx=model_fp32.onnx --saveEngine=model_fp16.plan {ws} --fp16",
+        f"--onnx=model_int8.onnx --saveEngine=model_int8.plan {ws} --int8 --fp16",
+    ]
+    if name == "jetson_xavier":
+        assert target.jetpack == "5.1" and target.tensorrt == ("8.5",)
+        dla = f"--onnx=model_fp32.onnx --saveEngine=model_fp16_dla0.plan {ws} --fp16"
+        assert _run_script(script, tool, "8.5.2") == [
+            *weak,
+            f"{dla} --useDLACore=0 --allowGPUFallback",
+        ]
+    else:
+        assert target.tensorrt == ("8.6", "10.3") and target.dla_core is None
+        assert _run_script(script, tool, "8.6.2") == weak
+        assert _run_script(script, tool, "10.3.0") == weak
+        assert _run_script(script, tool, "10.3.0", STRONGLY_TYPED="1") == [
+            f"--onnx=model_fp32.onnx --saveEngine=model_fp32.plan {ws}",
+            f"--onnx=model_fp16.onnx --saveEngine=model_fp16.plan {ws} --stronglyTyped",
+            f"--onnx=model_int8.onnx --saveEngine=model_int8.plan {ws} --stronglyTyped",
+        ]
+    # TensorRT 11 has no precision flags: each engine from the ONNX of its precision
+    assert _run_script(script, tool, "11.4.1") == [
+        f"--onnx=model_{p}.onnx --saveEngine=model_{p}.plan {ws}" for p in ("fp32", "fp16", "int8")
+    ]
+    bad = subprocess.run(
+        ["bash", str(script)],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "TRTEXEC": str(tool), "TRT_VERSION": "unknown"},
+    )
+    assert bad.returncode == 2 and "TRT_VERSION" in bad.stderr
+
+
+def test_export_folder_has_build_script(exported: Any) -> None:
+    script = exported.files["build_engine.sh"]
+    assert os.access(script, os.X_OK)
+    text = script.read_text()
+    assert exported.manifest["checkpoint_sha256"] in text
+    assert "bev_t0 (1, 3, 64, 64)" in text
+    subprocess.run(["bash", "-n", str(script)], check=True)
+
+
+def test_bad_checkpoints_are_named(tiny_root: Path, tmp_path: Path) -> None:
+    from bevmtl.cli.eval import CheckpointError
+    from bevmtl.export import export_checkpoint
+
+    dm = _tiny_datamodule(tiny_root)
+    other = tmp_path / "other.ckpt"
+    torch.save(
+        {
+            "state_dict": {"model.x": torch.zeros(1)},
+            "hyper_parameters": {"config": {"model": {"_target_": "torch.nn.Identity"}}},
+        },
+        other,
+    )
+    with pytest.raises(CheckpointError, match="do not fit"):
+        export_checkpoint(other, dm, tmp_path / "out")
+    empty = tmp_path / "identity.ckpt"
+    torch.save(
+        {
+            "state_dict": {},
+            "hyper_parameters": {"config": {"model": {"_target_": "torch.nn.Identity"}}},
+        },
+        empty,
+    )
+    with pytest.raises(CheckpointError, match="not a bevmtl MultiTaskModel"):
+        export_checkpoint(empty, dm, tmp_path / "out")
+    foreign = tmp_path / "foreign.ckpt"
+    torch.save({"state_dict": {}, "weights": torch.zeros(2)}, foreign)
+    with pytest.raises(CheckpointError, match="no bevmtl model config"):
+        export_checkpoint(foreign, dm, tmp_path / "out")
+
+
+def test_wrong_grid_checkpoint_and_wrong_window_shape(
+    exported: Any, tiny_root: Path, tmp_path: Path
+) -> None:
+    from bevmtl.cli.eval import CheckpointError
+    from bevmtl.cli.export import run_export
+    from bevmtl.export import InputShapeError, OrtBackend, open_backend
+    from bevmtl.export.graph import GraphIO, TensorSpec
+
+    cfg = export_cfg(
+        tiny_root, Path(exported.manifest["checkpoint"]), tmp_path, "data.num_frames=2"
+    )
+    with pytest.raises(CheckpointError, match="num_frames"):
+        run_export(cfg)
+    ort = open_backend(exported.out_dir, "onnxruntime", "int8")
+    with pytest.raises(InputShapeError, match=r"bev_t0 \(1, 3, 64, 64\)"):
+        ort.run(np.zeros((3, 3, 32, 32), np.float32))
+    with pytest.raises(InputShapeError, match="'bev_t1' expects shape"):
+        ort.run_feeds({f"bev_t{k}": np.zeros((1, 3, 64, 64 if k != 1 else 32)) for k in range(3)})
+    other = GraphIO(tuple(TensorSpec(f"bev_t{k}", (1, 3, 128, 96)) for k in range(3)), ())
+    with pytest.raises(InputShapeError, match="another grid"):
+        OrtBackend(exported.files["fp32"], other)
+    from bevmtl.export import ManifestError
+
+    with pytest.raises(ManifestError, match="no 'fp64' variant"):
+        open_backend(exported.out_dir, "onnxruntime", "fp64")
+    with pytest.raises(ManifestError, match="no manifest"):
+        open_backend(tmp_path, "onnxruntime", "fp32")
+
+
+def test_missing_calibration_set(exported: Any, tiny_root: Path, tmp_path: Path) -> None:
+    from bevmtl.cli.export import run_export
+    from bevmtl.export import CalibrationError
+    from bevmtl.export.onnx import read_io
+    from bevmtl.export.quantize import quantize_int8
+
+    fp32 = exported.files["fp32"]
+    with pytest.raises(CalibrationError, match="no calibration windows"):
+        quantize_int8(fp32, tmp_path / "q.onnx", [], read_io(fp32), source="split 'train'")
+    with pytest.raises(CalibrationError, match=r"calibration window 0 has shape \(3, 3, 32, 32\)"):
+        quantize_int8(fp32, tmp_path / "q.onnx", [np.zeros((3, 3, 32, 32))], read_io(fp32))
+    ckpt = Path(exported.manifest["checkpoint"])
+    cfg = export_cfg(tiny_root, ckpt, tmp_path, "export=cpu", "options.calibration_windows=0")
+    with pytest.raises(CalibrationError, match="calibration_windows=0"):
+        run_export(cfg)
+    cfg = export_cfg(tiny_root, ckpt, tmp_path, "export=cpu", "options.calibration_split=nosuch")
+    with pytest.raises(CalibrationError, match=r"'nosuch' is not one of data\.splits"):
+        run_export(cfg)
+    assert not list(tmp_path.glob("*.onnx"))  # checked before anything is written
+
+
+def test_export_rejects_ir_older_than_opset(exported: Any, tmp_path: Path) -> None:
+    from bevmtl.cli.eval import load_model
+    from bevmtl.export import DeployableGraph, ExportError
+    from bevmtl.export.onnx import export_onnx
+
+    model, _ = load_model(exported.manifest["checkpoint"])
+    graph = DeployableGraph(model, (3, 3, 64, 64))
+    with pytest.raises(ExportError, match="ir_version=7 cannot hold opset 17"):
+        export_onnx(graph, tmp_path / "m.onnx", opset=17, ir_version=7)
+    with pytest.raises(ExportError, match="exporter='jit'"):
+        export_onnx(graph, tmp_path / "m.onnx", exporter="jit")
+    io = export_onnx(graph, tmp_path / "m13.onnx", opset=13, ir_version=7)
+    assert onnx.load(str(tmp_path / "m13.onnx")).ir_version == 7 and io.input_names[0] == "bev_t0"
+
+
+def test_dynamo_exporter_gives_the_same_graph(exported: Any, tmp_path: Path) -> None:
+    pytest.importorskip("onnxscript", reason="exporter='dynamo' needs the onnxscript package")
+    from bevmtl.cli.eval import load_model
+    from bevmtl.export import DeployableGraph, OrtBackend
+    from bevmtl.export.onnx import export_onnx
+
+    model, _ = load_model(exported.manifest["checkpoint"])
+    graph = DeployableGraph(model, (3, 3, 64, 64))
+    export_onnx(graph, tmp_path / "d.onnx", exporter="dynamo")
+    assert onnx.load(str(tmp_path / "d.onnx")).ir_version == 8
+    x = np.random.default_rng(0).random((3, 3, 64, 64), dtype=np.float32)
+    a = OrtBackend(tmp_path / "d.onnx").run(x)["motion_logits"]
+    b = OrtBackend(exported.files["fp32"]).run(x)["motion_logits"]
+    assert np.abs(a - b).max() <= 1e-4
+
+
+def test_tensorrt_engine_parity(exported: Any, tmp_path: Path) -> None:
+    pytest.importorskip(
+        "tensorrt", reason="TensorRT Python package not installed: engine build and parity skipped"
+    )
+    if not torch.cuda.is_available():
+        pytest.skip("TensorRT is installed but no CUDA GPU is visible: engine build skipped")
+    from bevmtl.export import OrtBackend
+    from bevmtl.export.tensorrt import TensorRTBackend, build_engine
+
+    fp32 = exported.files["fp32"]
+    plan = build_engine(fp32, tmp_path / "model_fp32.plan", "fp32")
+    trt = TensorRTBackend(plan, fp32)
+    x = np.random.default_rng(0).random((3, 3, 64, 64), dtype=np.float32)
+    ref = OrtBackend(fp32).run(x)["motion_logits"]
+    assert np.abs(trt.run(x)["motion_logits"] - ref).max() <= 1e-3
+    half = TensorRTBackend(build_engine(fp32, tmp_path / "model_fp16.plan", "fp16"), fp32)
+    assert (half.run(x)["motion_logits"].argmax(1) == ref.argmax(1)).mean() >= 0.99
+
+
+@pytest.mark.slow
+def test_callback_exports_after_fast_dev_run(tiny_root: Path, tmp_path: Path) -> None:
+    from bevmtl.cli.train import train
+
+    cfg = _train_cfg(
+        tiny_root,
+        tmp_path,
+        "trainer.fast_dev_run=true",
+        "callbacks=export",
+        "export@callbacks.export.target=cpu",
+        "callbacks.export.options.calibration_windows=2",
+        "callbacks.export.options.parity_windows=2",
+        "callbacks.export.options.eval_windows=2",
+        "callbacks.export.options.latency_repeat=1",
+    )
+    train(cfg)
+    out = tmp_path / "export"
+    m = read_manifest(out)
+    # fast_dev_run saves no checkpoint: the callback wrote the weights it exported
+    assert m["checkpoint_sha256"] == sha256_file(out / "source.ckpt")
+    assert m["target"]["name"] == "cpu" and set(m["variants"]) == {"fp32", "int8", "int8_cpu"}
+    for v in m["variants"].values():
+        assert (out / v["file"]).is_file()
+    assert (out / "evaluation.md").is_file() and not (out / "build_engine.sh").exists()
+    assert m["reports"]["parity"]["onnxruntime_fp32"]["max_abs_diff"] <= 1e-4

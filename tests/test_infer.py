@@ -1,0 +1,142 @@
+"""Streaming inference: the segmenter reproduces batch evaluation scan by scan, and
+``bevmtl-infer`` writes the official ``.label`` files ``bevmtl-eval`` would."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from test_export import export_cfg, trained_checkpoint
+from test_training import _tiny_datamodule
+
+from bevmtl.data.labels import RAW_MOVING, RAW_STATIC
+from bevmtl.data.semantickitti import SemanticKITTISequence, read_label, read_scan
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread() -> Any:
+    """Tiny tensors: a second intra-op thread only waits when the machine is busy."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def ckpt(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return trained_checkpoint(tiny_root, tmp_path_factory.mktemp("trained"))
+
+
+@pytest.fixture(scope="module")
+def export_dir(tiny_root: Path, ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from bevmtl.cli.export import run_export
+
+    out = tmp_path_factory.mktemp("export")
+    run_export(export_cfg(tiny_root, ckpt, out, "export=cpu", "options.evaluate=false"))
+    return out
+
+
+def _batch_predictions(root: Path, ckpt: Path) -> list[dict[str, Any]]:
+    """Per validation window (sequence 01, in order): logits, BEV mask and per-point flags as
+    batch evaluation computes them (data pipeline + model + task decoding)."""
+    from bevmtl.cli.eval import load_model
+    from bevmtl.tasks.motion import points_from_cells
+
+    model, _ = load_model(ckpt)
+    task = model.tasks["motion"]
+    ds = _tiny_datamodule(root).dataset("val")
+    out = []
+    for i in range(len(ds)):
+        sample = ds[i]
+        with torch.no_grad():
+            raw = model({"bev": sample["bev"][None]})["motion"]
+        moving = task.decode(raw)["moving"][0]
+        flags = points_from_cells(moving, sample["point_cells"]).numpy()
+        out.append({"logits": raw["logits"][0].numpy(), "mask": moving.numpy(), "flags": flags})
+    return out
+
+
+def test_streaming_matches_batch_evaluation(tiny_root: Path, ckpt: Path, export_dir: Path) -> None:
+    from bevmtl.infer import StreamingSegmenter
+
+    seq = SemanticKITTISequence(tiny_root / "sequences" / "01")
+    batch = _batch_predictions(tiny_root, ckpt)
+    assert len(batch) == len(seq)
+    assert any(b["mask"].any() for b in batch), "the model must predict some moving cells"
+    for seg in (
+        StreamingSegmenter.from_checkpoint(ckpt, threads=1),
+        StreamingSegmenter.from_export(export_dir, precision="fp32", threads=1),
+    ):
+        for i, ref in enumerate(batch):
+            result = seg.step(seq.scan(i), seq.poses[i])
+            assert result.padded == tuple(k > i for k in range(3))
+            assert seg.history == min(i + 1, 2)
+            np.testing.assert_allclose(result.logits, ref["logits"], atol=1e-4)
+            np.testing.assert_array_equal(result.mask, ref["mask"])
+            np.testing.assert_array_equal(result.moving, ref["flags"])
+        seg.reset()
+        assert seg.history == 0
+        assert seg.step(seq.scan(3), seq.poses[3]).padded == (False, True, True)
+
+
+def test_int8_stream_agrees_and_non_finite_points_are_static(export_dir: Path) -> None:
+    from bevmtl.infer import StreamingSegmenter
+
+    rng = np.random.default_rng(0)
+    seg32 = StreamingSegmenter.from_export(export_dir, precision="fp32")
+    seg8 = StreamingSegmenter.from_export(export_dir, precision="int8_cpu")
+    for k in range(3):
+        pts = np.column_stack(
+            [rng.uniform(0, 12.8, 500), rng.uniform(-6.4, 6.4, 500), rng.uniform(-2, 1, 500)]
+        )
+        pts = np.column_stack([pts, rng.uniform(0, 1, 500)]).astype(np.float32)
+        pts[:5] = np.nan
+        pts[5:10, 0] = 100.0  # outside the grid
+        pose = np.eye(4)
+        pose[0, 3] = 0.5 * k
+        a, b = seg32.step(pts, pose), seg8.step(pts, pose)
+        assert a.moving.shape == (500,) and not a.moving[:10].any() and not b.moving[:10].any()
+        assert (a.cells[:10] == -1).all() and (a.cells[10:] >= 0).all()
+        assert a.mask.shape == (64, 64) and (a.mask == b.mask).mean() >= 0.97
+
+
+def test_segmenter_rejects_mismatched_backends_and_scans(export_dir: Path) -> None:
+    from bevmtl.data.bev import BEVEncoder
+    from bevmtl.export import open_backend
+    from bevmtl.infer import StreamingSegmenter
+
+    backend = open_backend(export_dir, "onnxruntime", "fp32")
+    with pytest.raises(ValueError, match=r"takes windows \(3, 3, 64, 64\)"):
+        StreamingSegmenter(backend, BEVEncoder(), num_frames=3)  # the default 480 x 320 grid
+    seg = StreamingSegmenter.from_export(export_dir)
+    with pytest.raises(ValueError, match=r"points must be \(N, 4\)"):
+        seg.step(np.zeros((10, 3)), np.eye(4))
+    with pytest.raises(ValueError, match="pose must be a finite"):
+        seg.step(np.zeros((10, 4)), np.eye(3))
+
+
+def test_infer_cli_writes_official_labels(
+    tiny_root: Path, ckpt: Path, export_dir: Path, tmp_path: Path, capsys: Any
+) -> None:
+    from bevmtl.cli.infer import main
+
+    seq_dir = tiny_root / "sequences" / "01"
+    batch = _batch_predictions(tiny_root, ckpt)
+    assert (
+        main(["--ckpt", str(ckpt), "--sequence", str(seq_dir), "--out", str(tmp_path / "a")]) == 0
+    )
+    assert "frames/s" in capsys.readouterr().out
+    args = ["--export", str(export_dir), "--precision", "int8_cpu", "--threads", "1"]
+    assert main([*args, "--sequence", str(seq_dir), "--out", str(tmp_path / "b")]) == 0
+    seq = SemanticKITTISequence(seq_dir)
+    for i, ref in enumerate(batch):
+        name = f"{seq.frame_ids[i]:06d}.label"
+        sem, _ = read_label(tmp_path / "a" / "sequences" / "01" / "predictions" / name)
+        assert len(sem) == len(read_scan(seq.scan_path(i)))
+        np.testing.assert_array_equal(sem, np.where(ref["flags"], RAW_MOVING, RAW_STATIC))
+        q, _ = read_label(tmp_path / "b" / "sequences" / "01" / "predictions" / name)
+        assert set(np.unique(q)) <= {RAW_STATIC, RAW_MOVING} and len(q) == len(sem)
+        assert (q == sem).mean() >= 0.97
