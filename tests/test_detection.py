@@ -387,3 +387,36 @@ def test_multitask_fast_dev_run_on_mixed_data(tiny_root: Path, kitti_root: Path)
     assert np.isfinite(metrics["train/loss"])
     assert np.isfinite(metrics["train/detection/loss_heatmap"])
     assert "val/detection/ap_car_2.0m" in metrics
+
+
+def test_multitask_model_exports_every_task(tiny_root: Path, tmp_path: Path) -> None:
+    """The export hook covers detection too: one graph, every task's raw maps as outputs."""
+    import onnx
+    from test_training import TINY, _compose
+
+    from bevmtl.config import build
+    from bevmtl.export.pipeline import ExportOptions, export_model
+
+    cfg = _compose(
+        "train",
+        [
+            "experiment=multitask",
+            f"data.root={tiny_root}",
+            *TINY,
+            "backbone.widths=[8,8,16,16,16]",
+            "tasks.detection.head.hidden_channels=8",
+        ],
+        tmp_path,
+    )
+    torch.manual_seed(0)
+    model = build(cfg.model).eval()
+    data = build(cfg.data)
+    options = ExportOptions(parity_windows=2, calibration_windows=2, evaluate=False, threads=1)
+    result = export_model(model, data, tmp_path / "export", options=options)
+    graph = onnx.load(str(tmp_path / "export" / "model_fp32.onnx"))
+    names = [o.name for o in graph.graph.output]
+    assert names[:6] == [
+        f"detection_{k}" for k in ("heatmap", "offset", "z", "size", "yaw_bin", "yaw_res")
+    ]
+    assert names[6:] == ["motion_logits"]
+    assert result is not None

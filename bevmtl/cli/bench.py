@@ -16,6 +16,9 @@ after ``--``) and prints parameters, FP32 size, GMAC per inference at the config
 batch-1 CPU latency with 1 and 2 threads (eager, NCHW and channels-last), training samples/s,
 and data-loader samples/s measured on its own.
 
+``multitask`` compares the inference cost (parameters, GMAC, batch-1 CPU latency) of
+``experiment=multitask`` against its detection-only and motion-only models run separately.
+
 ``export`` exports a checkpoint (``conf/export.yaml``; overrides as for ``bevmtl-export``) into a
 temporary folder (or ``--out``) and prints the paper's Table 3 for this machine: every variant
 (FP32 PyTorch, FP32/FP16/INT8 onnxruntime, TensorRT and CUDA PyTorch where present) with its
@@ -247,6 +250,54 @@ def bench_export(
             print(f"  {precision:<9s} {1 / med:6.1f} frames/s (median {1e3 * med:.1f} ms per scan)")
 
 
+MULTITASK_MODELS: dict[str, list[str]] = {
+    "detection only": ["task=[detection]"],
+    "motion only": ["task=[motion]", "backbone=none"],
+    "multi-task": [],
+}
+
+
+def bench_multitask(overrides: list[str], repeat: int, threads: int) -> None:
+    """Inference cost of the multi-task model against detection and motion run separately.
+
+    The three models come from ``experiment=multitask`` (plus ``overrides``): the shared
+    backbone with both heads; the backbone with the detection head alone; and the motion head
+    alone with its own current-frame encoder (no backbone). Prints parameters, GMAC and batch-1
+    CPU latency of each, and the multi-task model's cost as a fraction of the other two summed.
+    """
+    import torch
+    from hydra import compose, initialize_config_module
+
+    from bevmtl.config import build
+    from bevmtl.models.profile import count_macs, count_parameters, latency_ms
+
+    rows = {}
+    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
+        for name, extra in MULTITASK_MODELS.items():
+            cfg = compose(
+                "train",
+                overrides=["paths.output_dir=.", "experiment=multitask", *overrides, *extra],
+            )
+            grid = build(cfg.data.grid)
+            t, c = int(cfg.data.num_frames), len(cfg.data.channels)
+            torch.manual_seed(0)
+            model = build(cfg.model).eval()
+            batch = ({"bev": torch.rand(1, t, c, *grid.shape)},)
+            macs = count_macs(model, batch)
+            med, p90 = latency_ms(model, batch, threads=threads, repeat=repeat)
+            rows[name] = (count_parameters(model), macs, med, p90)
+    print(f"multi-task inference cost at {grid.shape[0]}x{grid.shape[1]} cells, T={t}, batch 1,")
+    print(f"{threads} thread(s), median of {repeat}:")
+    print(f"  {'model':16s} {'parameters':>11s} {'GMAC':>7s} {'latency ms':>11s} {'p90':>7s}")
+    for name, (params, macs, med, p90) in rows.items():
+        print(f"  {name:16s} {params:11,d} {macs / 1e9:7.3f} {med:11.1f} {p90:7.1f}")
+    det, mot, multi = (rows[k] for k in MULTITASK_MODELS)
+    print(
+        f"  multi-task / (detection + motion): {multi[1] / (det[1] + mot[1]):.2f} of the GMAC, "
+        f"{multi[2] / (det[2] + mot[2]):.2f} of the latency"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bevmtl-bench", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what")
@@ -264,6 +315,10 @@ def main(argv: list[str] | None = None) -> int:
     model.add_argument("--train-steps", type=int, default=3)
     model.add_argument("--loader-batches", type=int, default=5)
     model.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. experiment=quickstart")
+    multi = sub.add_parser("multitask", help="multi-task model vs the two tasks run separately")
+    multi.add_argument("--repeat", type=int, default=20)
+    multi.add_argument("--threads", type=int, default=1)
+    multi.add_argument("overrides", nargs="*", help="Hydra overrides of experiment=multitask")
     exp = sub.add_parser("export", help="Table 3: every exported variant's IoU, latency, size")
     exp.add_argument("--threads", type=int, default=2, help="CPU threads per inference")
     exp.add_argument("--repeat", type=int, default=30, help="timed calls per variant")
@@ -283,6 +338,9 @@ def main(argv: list[str] | None = None) -> int:
             args.stream_sequence,
             args.stream_scans,
         )
+        return 0
+    if args.what == "multitask":
+        bench_multitask(args.overrides, args.repeat, args.threads)
         return 0
     if args.what == "model":
         bench_model(args.overrides, args.repeat, args.train_steps, args.loader_batches)

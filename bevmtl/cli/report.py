@@ -70,8 +70,14 @@ class RunResult:
 
 
 def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
+    """``dotted.key -> value`` of every leaf, plus a summary entry for every mapping (its
+    ``_target_``'s class name in angle brackets, else ``{...}``), so that a subtree that is
+    null in one run and a config in another shows up as that one key."""
     if isinstance(node, Mapping):
         out: dict[str, Any] = {}
+        if prefix:
+            target = node.get("_target_")
+            out[prefix[:-1]] = f"<{str(target).rsplit('.', 1)[-1]}>" if target else "{...}"
         for k, v in node.items():
             out.update(_flatten(v, f"{prefix}{k}."))
         return out
@@ -125,11 +131,17 @@ def collect(sweep_dir: str | Path) -> list[RunResult]:
     if not runs:
         raise ValueError(f"{root}: no runs (no <job>/.hydra/config.yaml below it)")
     keys = sorted({k for r in runs for k in r.config})
+    differing: list[str] = []
     for key in keys:
         if key.startswith(IGNORED_PREFIXES):
             continue
+        # below a key that already differs (e.g. null in one run, a config in another) the
+        # details would only repeat it
+        if any(key.startswith(f"{d}.") for d in differing):
+            continue
         values = [r.config.get(key, "<absent>") for r in runs]
         if any(v != values[0] for v in values):
+            differing.append(key)
             for r, v in zip(runs, values, strict=True):
                 r.difference[key] = v
     return runs
@@ -153,7 +165,7 @@ def _fmt(value: Any) -> str:
 def _rows(runs: Sequence[RunResult], metrics: Sequence[str]) -> list[list[str]]:
     rows = []
     for r in runs:
-        diff = "; ".join(f"{k}={_fmt(v)}" for k, v in r.difference.items())
+        diff = "; ".join(f"{k}={'null' if v is None else _fmt(v)}" for k, v in r.difference.items())
         status = r.status if r.status == "ok" else f"failed: {r.error}"
         rows.append([str(r.job), r.label, status, diff, *(_fmt(r.metrics.get(m)) for m in metrics)])
     return rows

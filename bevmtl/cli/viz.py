@@ -50,6 +50,17 @@ def _predict(model: MultiTaskModel | None, bev: torch.Tensor) -> np.ndarray | No
     return logits.argmax(0).numpy().astype(bool)
 
 
+def _predicted_boxes(model: MultiTaskModel | None, bev: torch.Tensor) -> dict[str, np.ndarray]:
+    """``{"predicted": (K, 7)}`` boxes of the detection task above its score threshold, or {}."""
+    if model is None or "detection" not in model.tasks:
+        return {}
+    task = model.tasks["detection"]
+    with torch.inference_mode():
+        out = model({"bev": bev[None]})["detection"]
+        found = task.as_lists(task.decode(out))[0]  # type: ignore[operator]
+    return {"predicted": found["boxes"].numpy().astype(np.float64)}
+
+
 def _boxes(dataset: Any, sample: dict[str, Any]) -> dict[str, np.ndarray]:
     """Ground-truth boxes of the window's current scan, where the sequence has ``boxes/``."""
     from bevmtl.data.boxes import read_boxes
@@ -94,7 +105,7 @@ def render(cfg: DictConfig) -> list[Path]:
         meta = sample["meta"]
         tag = f"{meta['sequence']}_{meta['frame']:06d}"
         pred = _predict(model, sample["bev"])
-        boxes = _boxes(dataset, sample)
+        boxes = {**_boxes(dataset, sample), **_predicted_boxes(model, sample["bev"])}
         written.append(
             render_panels(
                 _panels(sample, pred),
