@@ -10,6 +10,7 @@ Only plain Python values go into ``hparams``, so checkpoints load with
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
@@ -145,10 +146,14 @@ class BEVMTLModule(pl.LightningModule):
             summaries = getattr(task, "summary_metrics", None)
             if summaries is None or stage not in summaries:
                 continue
+            if stage == "train" and not getattr(task, "metrics_on_train", True):
+                continue
             for metric in summaries[stage].values():
-                if not getattr(metric, "update_called", True):
-                    continue
-                values = metric.compute()
+                # Computed even where this rank saw no sample of the task (a mixed dataset):
+                # compute() is a collective under DDP, so every rank must take part.
+                with warnings.catch_warnings():
+                    warnings.filterwarnings("ignore", message=".*compute.*before.*update.*")
+                    values = metric.compute()
                 self.log_dict({f"{stage}/{name}/{k}": v for k, v in values.items()})
                 metric.reset()
 

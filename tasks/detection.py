@@ -345,13 +345,17 @@ class KeypointDetectionTask(nn.Module):
     def update_metrics(
         self, stage: str, outputs: Mapping[str, Tensor], targets: Mapping[str, Any] | None
     ) -> None:
-        """Feed the samples that have boxes to the stage's AP metrics."""
+        """Feed the samples that have boxes to the stage's AP metrics.
+
+        Ground truth is what the grid can see: objects whose centre lies outside it are neither
+        targets nor scored (the boxes files list objects up to 100 m away).
+        """
         if targets is None or stage not in self.summary_metrics:
             return
         samples = targets["samples"].tolist()
         preds = self.as_lists(self.decode(outputs), samples)
         gts = []
         for i in samples:
-            keep = targets["valid"][i]
+            keep = targets["mask"][i]
             gts.append({"boxes": targets["boxes"][i][keep], "labels": targets["labels"][i][keep]})
         self.summary_metrics[stage].update(preds, gts)

@@ -228,27 +228,49 @@ print("ok")
 # ----------------------------------------------------------------------------- training
 
 
-def test_bevdetnet_fast_dev_run(tiny_root: Path, tmp_path: Path) -> None:
+def test_bevdetnet_train_then_eval(tiny_root: Path, tmp_path: Path) -> None:
     from test_training import TINY, _compose
 
+    from bevmtl.cli.eval import evaluate
     from bevmtl.cli.train import train
 
+    tiny = [o for o in TINY if not o.startswith("tasks.motion")]
     cfg = _compose(
         "train",
         [
             "experiment=bevdetnet",
             f"data.root={tiny_root}",
-            *[o for o in TINY if not o.startswith("tasks.motion")],
+            *tiny,
             "backbone.widths=[8,8,16,16,16]",
             "tasks.detection.head.hidden_channels=8",
-            "trainer.fast_dev_run=true",
             "logger=none",
+            "callbacks.bev_images=null",
         ],
-        tmp_path,
+        tmp_path / "run",
     )
     metrics = train(cfg)
     assert np.isfinite(metrics["train/detection/loss_heatmap"])
     assert "val/detection/ap_car_2.0m" in metrics
+    # bevmtl-eval takes the detection classes from the checkpoint (its config has no tasks)
+    ev = _compose(
+        "eval",
+        [f"data.root={tiny_root}", *tiny[:6], f"ckpt_path={metrics['best_model_path']}"],
+        tmp_path / "eval",
+    )
+    scores = evaluate(ev)
+    assert scores["val/detection/ap_car_2.0m"] == pytest.approx(
+        metrics["test/detection/ap_car_2.0m"], abs=1e-6
+    )
+
+
+def test_objects_outside_the_grid_are_not_scored() -> None:
+    task = _task(score_threshold=0.5)
+    inside, outside = [6.03, 0.05, -1.0, 4.0, 2.0, 1.5, 0.0], [30.0, 0.0, -1.0, 4.0, 2.0, 1.5, 0.0]
+    batch = _batch([[inside, outside]], [[0, 0]], [True])
+    targets = task.build_targets(batch)
+    assert targets is not None
+    task.update_metrics("val", _perfect_outputs(task, targets), targets)
+    assert float(task.summary_metrics["val"]["center_ap"].compute()["ap_car_2.0m"]) == 1.0
 
 
 # ----------------------------------------------------------------------------- multi-task

@@ -101,6 +101,14 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
 
     datamodule = build(cfg.data)
     model, ckpt_cfg = load_model(cfg.ckpt_path, datamodule)
+    detection = (ckpt_cfg.get("tasks") or {}).get("detection")
+    if detection and getattr(datamodule, "box_spec", False) is None:
+        # the eval config has no tasks: take the detection classes from the checkpoint
+        from bevmtl.data.datamodule import BoxSpec
+
+        datamodule.box_spec = BoxSpec(
+            tuple(detection["classes"]), datamodule.box_source, datamodule.min_box_points
+        )
     module = BEVMTLModule(model, optimizer=torch.optim.SGD, run_config=ckpt_cfg)
     split = cfg.split
     if split not in datamodule.splits:

@@ -345,6 +345,7 @@ class BEVDataModule(pl.LightningDataModule):
         min_box_points: int = 5,
     ) -> None:
         super().__init__()
+        self.box_source, self.min_box_points = box_source, min_box_points
         self.box_spec = (
             BoxSpec(tuple(box_classes), box_source, min_box_points) if box_classes else None
         )
