@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -140,3 +140,15 @@ def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cfg = SynthConfig(num_sequences=2, num_frames=6, num_azimuth=600, quiet_stretches=0, seed=3)
     generate_dataset(root, cfg)
     return root
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread() -> Iterator[None]:
+    """One intra-op thread for a module of tiny-tensor tests: a second thread only waits when
+    the machine is busy (``pytestmark = pytest.mark.usefixtures("one_torch_thread")``)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

@@ -15,14 +15,7 @@ from test_training import _tiny_datamodule
 from bevmtl.data.labels import RAW_MOVING, RAW_STATIC
 from bevmtl.data.semantickitti import SemanticKITTISequence, read_label, read_scan
 
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread() -> Any:
-    """Tiny tensors: a second intra-op thread only waits when the machine is busy."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
