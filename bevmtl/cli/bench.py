@@ -250,48 +250,75 @@ def bench_export(
             print(f"  {precision:<9s} {1 / med:6.1f} frames/s (median {1e3 * med:.1f} ms per scan)")
 
 
-MULTITASK_MODELS: dict[str, list[str]] = {
-    "detection only": ["task=[detection]"],
-    "motion only": ["task=[motion]", "backbone=none"],
-    "multi-task": [],
-}
-
-
 def bench_multitask(overrides: list[str], repeat: int, threads: int) -> None:
     """Inference cost of the multi-task model against detection and motion run separately.
 
-    The three models come from ``experiment=multitask`` (plus ``overrides``): the shared
-    backbone with both heads; the backbone with the detection head alone; and the motion head
-    alone with its own current-frame encoder (no backbone). Prints parameters, GMAC and batch-1
-    CPU latency of each, and the multi-task model's cost as a fraction of the other two summed.
+    All three come from one composed ``experiment=multitask`` (plus ``overrides``): the shared
+    backbone with both heads; the same without the motion task (detection only); and the same
+    motion head without backbone and detection task, so it has its own current-frame encoder
+    (motion only). Prints parameters, GMAC and batch-1 CPU latency of each, and the multi-task
+    model's cost as a fraction of the other two summed.
     """
     import torch
     from hydra import compose, initialize_config_module
+    from omegaconf import OmegaConf, open_dict
 
     from bevmtl.config import build
-    from bevmtl.models.profile import count_macs, count_parameters, latency_ms
+    from bevmtl.models.profile import count_macs, count_parameters
 
-    rows = {}
     with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
-        for name, extra in MULTITASK_MODELS.items():
-            cfg = compose(
-                "train",
-                overrides=["paths.output_dir=.", "experiment=multitask", *overrides, *extra],
-            )
-            grid = build(cfg.data.grid)
-            t, c = int(cfg.data.num_frames), len(cfg.data.channels)
-            torch.manual_seed(0)
-            model = build(cfg.model).eval()
-            batch = ({"bev": torch.rand(1, t, c, *grid.shape)},)
-            macs = count_macs(model, batch)
-            med, p90 = latency_ms(model, batch, threads=threads, repeat=repeat)
-            rows[name] = (count_parameters(model), macs, med, p90)
+        cfg = compose("train", overrides=["paths.output_dir=.", "experiment=multitask", *overrides])
+    head = cfg.tasks.motion.head
+    widths = OmegaConf.to_container(head, resolve=True)
+    assert isinstance(widths, dict)
+    variants = {}
+    for name in ("detection only", "motion only", "multi-task"):
+        v = cfg.copy()
+        with open_dict(v):
+            if name == "detection only":
+                del v.tasks["motion"]
+            elif name == "motion only":
+                del v.tasks["detection"]
+                # the same head, resolved while the backbone still exists, then unshared
+                v.tasks.motion.head.encoder_widths = widths["encoder_widths"]
+                v.backbone = None
+        variants[name] = v
+    grid = build(cfg.data.grid)
+    t, c = int(cfg.data.num_frames), len(cfg.data.channels)
+    batch = {"bev": torch.rand(1, t, c, *grid.shape)}
+    models = {}
+    for name, v in variants.items():
+        torch.manual_seed(0)
+        models[name] = build(v.model).eval()
+    # Round-robin, one call of each model per round: timed one after the other, the later
+    # models ran up to 30 % slower (allocator state), which would bias the comparison.
+    samples: dict[str, list[float]] = {name: [] for name in models}
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.inference_mode():
+            for model in models.values():
+                for _ in range(3):
+                    model(batch)
+            for _ in range(repeat):
+                for name, model in models.items():
+                    t0 = time.perf_counter()
+                    model(batch)
+                    samples[name].append((time.perf_counter() - t0) * 1e3)
+    finally:
+        torch.set_num_threads(old_threads)
+    rows = {}
+    for name, model in models.items():
+        ordered = sorted(samples[name])
+        p90 = ordered[min(len(ordered) - 1, int(0.9 * len(ordered)))]
+        macs = count_macs(model, (batch,))
+        rows[name] = (count_parameters(model), macs, statistics.median(ordered), p90)
     print(f"multi-task inference cost at {grid.shape[0]}x{grid.shape[1]} cells, T={t}, batch 1,")
     print(f"{threads} thread(s), median of {repeat}:")
     print(f"  {'model':16s} {'parameters':>11s} {'GMAC':>7s} {'latency ms':>11s} {'p90':>7s}")
     for name, (params, macs, med, p90) in rows.items():
         print(f"  {name:16s} {params:11,d} {macs / 1e9:7.3f} {med:11.1f} {p90:7.1f}")
-    det, mot, multi = (rows[k] for k in MULTITASK_MODELS)
+    det, mot, multi = (rows[k] for k in ("detection only", "motion only", "multi-task"))
     print(
         f"  multi-task / (detection + motion): {multi[1] / (det[1] + mot[1]):.2f} of the GMAC, "
         f"{multi[2] / (det[2] + mot[2]):.2f} of the latency"

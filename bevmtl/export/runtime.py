@@ -166,6 +166,10 @@ class OrtBackend:
         if threads is not None:
             opts.intra_op_num_threads = int(threads)
             opts.inter_op_num_threads = 1
+        # No spin-waiting between calls: idle threads of one session (or of the other variants
+        # a benchmark keeps open) would otherwise steal the cores that preprocessing and the
+        # next call need; on 2 cores that made 2-thread INT8 slower than 1 thread.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.session = ort.InferenceSession(str(self.path), opts, providers=list(providers))
 
     def run(self, frames: Any) -> dict[str, np.ndarray]:

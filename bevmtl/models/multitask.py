@@ -49,6 +49,12 @@ class MultiTaskModel(nn.Module):
         super().__init__()
         if not tasks:
             raise ValueError("model.tasks is empty: select at least one task (e.g. task=[motion])")
+        if backbone is not None and not isinstance(backbone, nn.Module):
+            raise TypeError(
+                f"model.backbone must be a module or None, got {type(backbone).__name__} "
+                f"{backbone!r}: a backbone config without _target_ (backbone=none combined with "
+                "a preset that sets backbone.* keys?)"
+            )
         self.backbone = backbone
         self.tasks = nn.ModuleDict(dict(tasks))
 

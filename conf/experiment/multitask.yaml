@@ -10,6 +10,11 @@ defaults:
 
 task_name: multitask
 optimized_metric: val/motion/bev_iou
+tasks:
+  motion:
+    head:
+      # the backbone's enc1..enc3 replace the current-frame encoder: same widths, no adapters
+      encoder_widths: ${take:${backbone.widths},3}
 module:
   task_weights:
     detection: 1.0
