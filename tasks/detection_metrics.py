@@ -24,6 +24,7 @@ Boxes are ``(K, 7)`` x, y, z (centre), l, w, h [m], yaw [rad about z from x] in 
 
 from __future__ import annotations
 
+from abc import abstractmethod
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -316,15 +317,17 @@ class _DetectionAP(Metric):
             dist_reduce_fx="sum",
         )
 
+    @abstractmethod
     def _cost(self, pred_boxes: Tensor, gt_boxes: Tensor) -> tuple[F64, F64]:
         """``(cost (K, M), limits (T,))`` for one frame and class (lower cost is better)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def _key(self, cls: str, thr: float) -> str:
-        raise NotImplementedError
+        """The result key of class ``cls`` at threshold ``thr``."""
 
+    @abstractmethod
     def _mean_key(self, thr: float) -> str:
-        raise NotImplementedError
+        """The result key of the class mean at threshold ``thr``."""
 
     _overall_key = "map"
 

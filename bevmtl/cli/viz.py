@@ -63,12 +63,10 @@ def _predicted_boxes(model: MultiTaskModel | None, bev: torch.Tensor) -> dict[st
 
 def _boxes(dataset: Any, sample: dict[str, Any]) -> dict[str, np.ndarray]:
     """Ground-truth boxes of the window's current scan, where the sequence has ``boxes/``."""
-    from bevmtl.data.boxes import read_boxes
-
     meta = sample["meta"]
     seq = dataset.index.sequences[meta["sequence"]]
-    path = seq.path / "boxes" / f"{meta['frame']:06d}.txt"
-    return {"ground truth": read_boxes(path).boxes} if path.is_file() else {}
+    found = seq.boxes(seq.frame_ids.index(meta["frame"]))
+    return {"ground truth": found.boxes} if found is not None else {}
 
 
 def _panels(sample: dict[str, Any], pred: np.ndarray | None) -> list[tuple[str, np.ndarray]]:

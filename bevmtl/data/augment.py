@@ -24,6 +24,7 @@ redrawn.
 from __future__ import annotations
 
 import math
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import replace
 from typing import Any
@@ -84,8 +85,9 @@ def _wrap(angle: F64) -> F64:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
-class WindowTransform:
-    """Base of the transforms: ``p`` is the probability of applying it to a window."""
+class WindowTransform(ABC):
+    """Base of the transforms: ``p`` is the probability of applying it to a window; subclasses
+    implement ``apply`` (the transform itself, without the probability draw)."""
 
     p: float = 1.0
 
@@ -94,11 +96,13 @@ class WindowTransform:
             return window
         return self.apply(window, rng)
 
+    @abstractmethod
     def apply(self, window: Window, rng: np.random.Generator) -> Window:
-        raise NotImplementedError
+        """The transformed window (a new object; ``window`` is left as it is)."""
 
     def __repr__(self) -> str:
-        args = ", ".join(f"{k}={v!r}" for k, v in sorted(vars(self).items()))
+        # public attributes only: the parameters (private ones are derived lookup tables)
+        args = ", ".join(f"{k}={v!r}" for k, v in sorted(vars(self).items()) if k[0] != "_")
         return f"{type(self).__name__}({args})"
 
 
@@ -350,10 +354,6 @@ class CutPasteMotion(WindowTransform):
         self.x_range = None if x_range is None else (float(x_range[0]), float(x_range[1]))
         self.y_range = None if y_range is None else (float(y_range[0]), float(y_range[1]))
         self._cars, self._ground = self._table(self.car_ids), self._table(self.ground_ids)
-
-    def __repr__(self) -> str:
-        args = ", ".join(f"{k}={v!r}" for k, v in sorted(vars(self).items()) if k[0] != "_")
-        return f"{type(self).__name__}({args})"
 
     # -------------------------------------------------------------- helpers
 

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pytorch_lightning as pl
 import torch
 from torch.utils.data import DataLoader, Dataset, get_worker_info
@@ -46,6 +47,7 @@ from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
 from bevmtl.data.semantickitti import (
     SPLITS,
     DataError,
+    Frame,
     SemanticKITTIIndex,
     Window,
     read_label,
@@ -178,16 +180,14 @@ class WindowDataset(Dataset[dict[str, Any]]):
         assert self.augment is not None
         rng = self.generator()
         out = self.augment(window, rng)
-        for _ in range(self.redraws if self.min_moving_points > 0 else 0):
+        if self.min_moving_points <= 0:
+            return out
+        for _ in range(self.redraws):
             if moving_points(out.frames[0], self.label_map) >= self.min_moving_points:
-                break
+                return out
             out = self.augment(window, rng)
-        else:
-            if (
-                self.min_moving_points > 0
-                and moving_points(out.frames[0], self.label_map) < self.min_moving_points
-            ):
-                self.short_draws += 1
+        if moving_points(out.frames[0], self.label_map) < self.min_moving_points:
+            self.short_draws += 1
         return out
 
     def __len__(self) -> int:
@@ -481,11 +481,16 @@ class BEVDataModule(pl.LightningDataModule):
             if moving_points(frame, self.label_map) < self.min_moving_points:
                 continue
             kept.append(k)
-            cells = self.encoder.cell_index(frame.points)
-            labels = self.encoder.encode_labels(cells, self.label_map.motion(frame.semantic))
-            counts += np.bincount(labels[labels != IGNORE].ravel(), minlength=2)[:2]
+            counts += self._cell_counts(frame)
         atomic_write_text(path, json.dumps({"kept": kept, "cells": counts.tolist()}))
         return kept, counts.tolist()
+
+    def _cell_counts(self, frame: Frame) -> npt.NDArray[np.int64]:
+        """``[static, moving]`` labelled BEV cells of a labelled ``frame`` (its LiDAR frame)."""
+        assert frame.semantic is not None
+        cells = self.encoder.cell_index(frame.points)
+        labels = self.encoder.encode_labels(cells, self.label_map.motion(frame.semantic))
+        return np.bincount(labels[labels != IGNORE].ravel(), minlength=2)[:2]
 
     def _train_items(self, index: SemanticKITTIIndex) -> list[int]:
         if self.min_moving_points <= 0:
@@ -597,9 +602,7 @@ class BEVDataModule(pl.LightningDataModule):
             frame = ds.index.sequences[seq].frame(t)
             if frame.semantic is None:
                 continue
-            cells = self.encoder.cell_index(frame.points)
-            labels = self.encoder.encode_labels(cells, self.label_map.motion(frame.semantic))
-            counts += np.bincount(labels[labels != IGNORE].ravel(), minlength=2)[:2]
+            counts += self._cell_counts(frame)
         total = max(1, int(counts.sum()))
         self._frequencies = [float(c) / total for c in counts]
         atomic_write_text(

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bevmtl.data.boxes import Boxes
-from bevmtl.data.semantickitti import DataError, read_scan
+from bevmtl.data.semantickitti import DataError, read_scan, read_text_file
 
 __all__ = [
     "KITTI_CLASS_MAP",
@@ -74,12 +74,7 @@ def read_object_calib(path: str | os.PathLike[str]) -> dict[str, F64]:
         DataError: missing file, malformed line (``file:line``), or a missing required entry.
     """
     p = Path(path)
-    if not p.is_file():
-        raise DataError(f"{p}: calibration file not found")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as err:
-        raise DataError(f"{p}: not a text file ({err})") from err
+    text = read_text_file(p, "calibration")
     out: dict[str, F64] = {}
     for no, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
@@ -142,12 +137,7 @@ def read_object_labels(path: str | os.PathLike[str]) -> list[KITTIObject]:
             finite number, naming ``file:line``.
     """
     p = Path(path)
-    if not p.is_file():
-        raise DataError(f"{p}: label file not found")
-    try:
-        text = p.read_text(encoding="utf-8")
-    except UnicodeDecodeError as err:
-        raise DataError(f"{p}: not a text file ({err})") from err
+    text = read_text_file(p, "label")
     objects: list[KITTIObject] = []
     for no, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()

@@ -43,6 +43,7 @@ __all__ = [
     "read_label",
     "read_poses",
     "read_scan",
+    "read_text_file",
     "velo_to_cam_poses",
     "write_calib",
     "write_label",
@@ -81,6 +82,17 @@ class DataError(ValueError):
 def _check_file(path: Path, what: str) -> None:
     if not path.is_file():
         raise DataError(f"{path}: {what} file not found")
+
+
+def read_text_file(path: str | os.PathLike[str], what: str) -> str:
+    """The UTF-8 text of a ``what`` file (poses, calibration, labels, ...); ``DataError`` naming
+    the file when it is missing or not text."""
+    p = Path(path)
+    _check_file(p, what)
+    try:
+        return p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise DataError(f"{p}: not a text file ({err})") from err
 
 
 def read_scan(path: str | os.PathLike[str]) -> npt.NDArray[np.float32]:
@@ -125,13 +137,10 @@ def read_label(
     return (raw & 0xFFFF).astype(np.uint16), (raw >> 16).astype(np.uint16)
 
 
-def _read_matrix_lines(path: Path) -> list[tuple[int, str, list[float]]]:
+def _read_matrix_lines(path: Path, what: str) -> list[tuple[int, str, list[float]]]:
     """``(line number, key or '', 12 floats)`` for each non-empty line of a poses/calib file."""
     out: list[tuple[int, str, list[float]]] = []
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as err:
-        raise DataError(f"{path}: not a text file ({err})") from err
+    text = read_text_file(path, what)
     for no, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if not line:
@@ -151,8 +160,7 @@ def read_poses(path: str | os.PathLike[str]) -> npt.NDArray[np.float64]:
     Raises ``DataError`` for a line that does not hold exactly 12 finite numbers, or no lines.
     """
     p = Path(path)
-    _check_file(p, "poses")
-    rows = _read_matrix_lines(p)
+    rows = _read_matrix_lines(p, "poses")
     if not rows:
         raise DataError(f"{p}: no poses in file")
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
@@ -172,9 +180,8 @@ def read_poses(path: str | os.PathLike[str]) -> npt.NDArray[np.float64]:
 def read_calib(path: str | os.PathLike[str]) -> dict[str, npt.NDArray[np.float64]]:
     """Read a KITTI ``calib.txt``: ``{name: (3, 4) float64}`` for every ``NAME: 12 floats`` line."""
     p = Path(path)
-    _check_file(p, "calibration")
     out: dict[str, npt.NDArray[np.float64]] = {}
-    for no, key, values in _read_matrix_lines(p):
+    for no, key, values in _read_matrix_lines(p, "calibration"):
         if not key:
             raise DataError(f"{p}:{no}: expected 'NAME: 12 numbers'")
         if len(values) != 12:
