@@ -20,11 +20,14 @@ Tensors are ``(B, C, H, W)``; a frame stack is ``(B, T, C, H, W)`` ordered ``[t,
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+
+from bevmtl.errors import BEVMTLError
 
 __all__ = ["BEVGrid", "GridError", "rigid_transform_rows"]
 
@@ -58,7 +61,7 @@ def rigid_transform_rows(
     return out
 
 
-class GridError(ValueError):
+class GridError(BEVMTLError):
     """A BEV grid whose ranges, resolution or stride do not fit together."""
 
 
@@ -235,6 +238,26 @@ class BEVGrid:
         x = self.x_range[0] + (r + 0.5) * self.resolution
         y = self.y_range[0] + (c + 0.5) * self.resolution
         return x, y
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> BEVGrid:
+        """The grid a plain description holds (``to_dict``'s output, or a stored Hydra node
+        with ``_target_``); ``GridError`` naming a missing or unknown key."""
+        known = {"x_range", "y_range", "z_range", "resolution", "stride"}
+        ignored = {"_target_", "shape"}
+        unknown = sorted(set(values) - known - ignored)
+        if unknown:
+            raise GridError(f"BEVGrid has no field(s) {unknown}")
+        missing = sorted({"x_range", "y_range", "resolution"} - set(values))
+        if missing:
+            raise GridError(f"BEVGrid description lacks {missing}")
+        grid = cls(**{k: v for k, v in values.items() if k in known})
+        shape = values.get("shape")
+        if shape is not None and list(shape) != list(grid.shape):
+            raise GridError(
+                f"BEVGrid description says shape {list(shape)}, its ranges give {list(grid.shape)}"
+            )
+        return grid
 
     def to_dict(self) -> dict[str, object]:
         """Plain-python description (for manifests and checkpoints)."""

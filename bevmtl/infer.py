@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,7 +32,6 @@ from bevmtl.data.labels import MOVING
 from bevmtl.data.semantickitti import Frame, Window
 from bevmtl.export.graph import output_name
 from bevmtl.export.runtime import Backend, TorchBackend, open_backend
-from bevmtl.geometry import BEVGrid
 from bevmtl.tasks.motion import points_from_cells
 
 __all__ = ["StreamResult", "StreamingSegmenter"]
@@ -121,27 +121,22 @@ class StreamingSegmenter:
         device: str = "cpu",
         threads: int | None = None,
         half: bool = False,
+        trusted_targets: Sequence[str] = (),
     ) -> StreamingSegmenter:
         """A PyTorch segmenter from a bevmtl checkpoint; grid, channels, label rule and T come
-        from the config stored in it (raises ``CheckpointError`` for a foreign file)."""
+        from the config stored in it. Only allow-listed targets are built (``bevmtl.checkpoint``;
+        ``trusted_targets`` adds the caller's); raises ``CheckpointError`` for a foreign,
+        untrusted or broken file."""
         from pathlib import Path
 
-        from bevmtl.cli.eval import CheckpointError, load_model
+        from bevmtl.checkpoint import grid_from_config, load_model, require_model_type
         from bevmtl.models.multitask import MultiTaskModel
 
-        model, cfg = load_model(Path(ckpt_path))
-        if not isinstance(model, MultiTaskModel):
-            raise CheckpointError(
-                f"ckpt_path={ckpt_path}: holds a {type(model).__name__}, not a MultiTaskModel"
-            )
+        where = f"ckpt_path={ckpt_path}"
+        model, cfg = load_model(Path(ckpt_path), trusted=trusted_targets)
+        require_model_type(model, MultiTaskModel, where)
         data = cfg.get("data", {})
-        g = data.get("grid", {})
-        grid = BEVGrid(
-            x_range=tuple(g.get("x_range", (0.0, 48.0))),
-            y_range=tuple(g.get("y_range", (-16.0, 16.0))),
-            z_range=tuple(g.get("z_range", (-2.73, 1.27))),
-            resolution=float(g.get("resolution", 0.1)),
-        )
+        grid = grid_from_config(cfg, where)
         kwargs = {k: data[k] for k in ("channels", "label_rule") if k in data}
         encoder = BEVEncoder(grid=grid, **kwargs)
         t = int(data.get("num_frames", 3))

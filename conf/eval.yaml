@@ -10,6 +10,9 @@ defaults:
 
 task_name: eval
 ckpt_path: ???
+# extra _target_ names the checkpoint's stored model config may build, beyond bevmtl's own
+# layers and installed plugins' declared ones (bevmtl.checkpoint): only for files you trust
+trusted_targets: []
 split: val            # a split of data.splits
 write_predictions: true
 predictions_dir: ${paths.output_dir}/predictions

@@ -12,6 +12,9 @@ defaults:
 
 task_name: export
 ckpt_path: ???
+# extra _target_ names the checkpoint's stored model config may build, beyond bevmtl's own
+# layers and installed plugins' declared ones (bevmtl.checkpoint): only for files you trust
+trusted_targets: []
 out_dir: ${paths.output_dir}
 
 options:

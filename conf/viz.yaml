@@ -11,6 +11,9 @@ defaults:
 
 task_name: viz
 ckpt_path: null       # without it: inputs, labels and residuals only
+# extra _target_ names the checkpoint's stored model config may build, beyond bevmtl's own
+# layers and installed plugins' declared ones (bevmtl.checkpoint): only for files you trust
+trusted_targets: []
 split: val
 windows: [0]          # window indices within the split
 animate: false        # also write an animated GIF of a whole sequence of the split

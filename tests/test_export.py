@@ -114,7 +114,7 @@ def _val_windows(root: Path) -> list[dict[str, Any]]:
 
 
 def test_fp32_onnx_matches_pytorch_on_onnxruntime(exported: Any, tiny_root: Path) -> None:
-    from bevmtl.cli.eval import load_model
+    from bevmtl.checkpoint import load_model
     from bevmtl.export import OrtBackend
 
     path = exported.files["fp32"]
@@ -296,7 +296,7 @@ def test_export_folder_has_build_script(exported: Any) -> None:
 
 
 def test_bad_checkpoints_are_named(tiny_root: Path, tmp_path: Path) -> None:
-    from bevmtl.cli.eval import CheckpointError
+    from bevmtl.checkpoint import CheckpointError
     from bevmtl.export import export_checkpoint
 
     dm = _tiny_datamodule(tiny_root)
@@ -308,8 +308,10 @@ def test_bad_checkpoints_are_named(tiny_root: Path, tmp_path: Path) -> None:
         },
         other,
     )
-    with pytest.raises(CheckpointError, match="do not fit"):
+    with pytest.raises(CheckpointError, match="'torch.nn.Identity' is not an allowed target"):
         export_checkpoint(other, dm, tmp_path / "out")
+    with pytest.raises(CheckpointError, match="do not fit"):
+        export_checkpoint(other, dm, tmp_path / "out", trusted_targets=["torch.nn.Identity"])
     empty = tmp_path / "identity.ckpt"
     torch.save(
         {
@@ -319,7 +321,7 @@ def test_bad_checkpoints_are_named(tiny_root: Path, tmp_path: Path) -> None:
         empty,
     )
     with pytest.raises(CheckpointError, match="not a bevmtl MultiTaskModel"):
-        export_checkpoint(empty, dm, tmp_path / "out")
+        export_checkpoint(empty, dm, tmp_path / "out", trusted_targets=["torch.nn.Identity"])
     foreign = tmp_path / "foreign.ckpt"
     torch.save({"state_dict": {}, "weights": torch.zeros(2)}, foreign)
     with pytest.raises(CheckpointError, match="no bevmtl model config"):
@@ -329,7 +331,7 @@ def test_bad_checkpoints_are_named(tiny_root: Path, tmp_path: Path) -> None:
 def test_wrong_grid_checkpoint_and_wrong_window_shape(
     exported: Any, tiny_root: Path, tmp_path: Path
 ) -> None:
-    from bevmtl.cli.eval import CheckpointError
+    from bevmtl.checkpoint import CheckpointError
     from bevmtl.cli.export import run_export
     from bevmtl.export import InputShapeError, OrtBackend, open_backend
     from bevmtl.export.graph import GraphIO, TensorSpec
@@ -377,7 +379,7 @@ def test_missing_calibration_set(exported: Any, tiny_root: Path, tmp_path: Path)
 
 
 def test_export_rejects_ir_older_than_opset(exported: Any, tmp_path: Path) -> None:
-    from bevmtl.cli.eval import load_model
+    from bevmtl.checkpoint import load_model
     from bevmtl.export import DeployableGraph, ExportError
     from bevmtl.export.onnx import export_onnx
 
@@ -393,7 +395,7 @@ def test_export_rejects_ir_older_than_opset(exported: Any, tmp_path: Path) -> No
 
 def test_dynamo_exporter_gives_the_same_graph(exported: Any, tmp_path: Path) -> None:
     pytest.importorskip("onnxscript", reason="exporter='dynamo' needs the onnxscript package")
-    from bevmtl.cli.eval import load_model
+    from bevmtl.checkpoint import load_model
     from bevmtl.export import DeployableGraph, OrtBackend
     from bevmtl.export.onnx import export_onnx
 

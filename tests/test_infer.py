@@ -35,7 +35,7 @@ def export_dir(tiny_root: Path, ckpt: Path, tmp_path_factory: pytest.TempPathFac
 def _batch_predictions(root: Path, ckpt: Path) -> list[dict[str, Any]]:
     """Per validation window (sequence 01, in order): logits, BEV mask and per-point flags as
     batch evaluation computes them (data pipeline + model + task decoding)."""
-    from bevmtl.cli.eval import load_model
+    from bevmtl.checkpoint import load_model
     from bevmtl.tasks.motion import points_from_cells
 
     model, _ = load_model(ckpt)

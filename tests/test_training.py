@@ -158,7 +158,8 @@ def test_train_eval_resume_and_weights_only(tiny_root: Path, tmp_path: Path) -> 
 
 
 def test_eval_rejects_another_architecture(tiny_root: Path, tmp_path: Path) -> None:
-    from bevmtl.cli.eval import CheckpointError, evaluate
+    from bevmtl.checkpoint import CheckpointError
+    from bevmtl.cli.eval import evaluate
 
     ckpt = tmp_path / "other.ckpt"
     torch.save(
@@ -169,6 +170,10 @@ def test_eval_rejects_another_architecture(tiny_root: Path, tmp_path: Path) -> N
         ckpt,
     )
     ev = _compose("eval", [f"data.root={tiny_root}", *TINY[:6], f"ckpt_path={ckpt}"], tmp_path)
+    with pytest.raises(CheckpointError, match="not an allowed target"):
+        evaluate(ev)
+    trusting = [f"data.root={tiny_root}", *TINY[:6], f"ckpt_path={ckpt}"]
+    ev = _compose("eval", [*trusting, "trusted_targets=[torch.nn.Identity]"], tmp_path)
     with pytest.raises(CheckpointError, match="do not fit"):
         evaluate(ev)
     ev = _compose(

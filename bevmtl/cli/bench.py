@@ -35,6 +35,8 @@ from __future__ import annotations
 
 import os
 
+from bevmtl.cli.common import cli_errors
+
 # One thread for BLAS/OpenMP; must be set before numpy is imported.
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -325,6 +327,7 @@ def bench_multitask(overrides: list[str], repeat: int, threads: int) -> None:
     )
 
 
+@cli_errors("bevmtl-bench")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bevmtl-bench", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what")

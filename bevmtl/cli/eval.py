@@ -4,7 +4,8 @@
     bevmtl-eval ckpt_path=... data=semantickitti data.root=/data/semantickitti split=val
 
 The model is rebuilt from the config stored in the checkpoint (``hparams["config"]``; the
-checkpoint loads with ``torch.load(weights_only=True)``). Predictions go to
+checkpoint loads with ``torch.load(weights_only=True)`` and only allow-listed targets are built,
+``bevmtl.checkpoint``). Predictions go to
 ``<predictions_dir>/sequences/NN/predictions/NNNNNN.label`` (9 static / 251 moving per point,
 points outside the grid static), the layout semantic-kitti-api's ``evaluate_mos.py`` reads.
 The metrics table is printed and saved as ``metrics.json`` and ``metrics.md``; ``plots/`` gets the
@@ -23,70 +24,16 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
+from bevmtl.checkpoint import check_data, load_model, names, require_model_type
+from bevmtl.cli.common import cli_errors
 from bevmtl.config import build, register_resolvers
+from bevmtl.errors import ConfigError
 from bevmtl.fileio import atomic_write_text
 from bevmtl.report import FrameStatsAccumulator, write_report
 
 log = logging.getLogger("bevmtl.eval")
 
-__all__ = ["evaluate", "load_checkpoint", "main"]
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that is missing, unreadable or does not fit the configured model."""
-
-
-def load_checkpoint(path: str | Path) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
-    """``(config, state_dict)`` of a bevmtl checkpoint, read with ``weights_only=True``."""
-    p = Path(path)
-    if not p.is_file():
-        raise CheckpointError(f"ckpt_path={p}: file not found")
-    try:
-        ckpt = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch raises several types for foreign or broken files
-        raise CheckpointError(f"ckpt_path={p}: not a loadable checkpoint ({err})") from err
-    config = (ckpt.get("hyper_parameters") or {}).get("config")
-    if not isinstance(config, dict) or "model" not in config:
-        raise CheckpointError(f"ckpt_path={p}: no bevmtl model config in its hyper_parameters")
-    return config, ckpt["state_dict"]
-
-
-def load_model(path: str | Path, datamodule: Any | None = None) -> tuple[Any, dict[str, Any]]:
-    """``(model in eval mode, its config)`` rebuilt from a checkpoint.
-
-    With ``datamodule`` the checkpoint's grid, channels and T are checked against it first.
-    """
-    ckpt_cfg, state = load_checkpoint(path)
-    if datamodule is not None:
-        _check_data(ckpt_cfg, datamodule, str(path))
-    model = build(ckpt_cfg["model"])
-    try:
-        model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
-    except RuntimeError as err:
-        first = str(err).splitlines()[1].strip() if "\n" in str(err) else str(err)
-        raise CheckpointError(
-            f"ckpt_path={path}: weights do not fit the model in its config ({first})"
-        ) from err
-    return model.eval(), ckpt_cfg
-
-
-def _check_data(ckpt_cfg: dict[str, Any], data: Any, path: str) -> None:
-    trained = ckpt_cfg.get("data", {})
-    now = {"num_frames": data.num_frames, "channels": list(data.encoder.channels)}
-    for key, value in now.items():
-        if key in trained and trained[key] != value:
-            raise CheckpointError(
-                f"ckpt_path={path}: trained with data.{key}={trained[key]}, configured {value}"
-            )
-    if "grid" in trained:
-        g = trained["grid"]
-        shape = data.grid.shape
-        if [g.get("x_range"), g.get("y_range"), g.get("resolution")] != [
-            list(data.grid.x_range),
-            list(data.grid.y_range),
-            data.grid.resolution,
-        ]:
-            raise CheckpointError(f"ckpt_path={path}: trained on grid {g}, configured {shape}")
+__all__ = ["evaluate", "main"]
 
 
 def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, float]:
@@ -97,10 +44,15 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     """
     import pytorch_lightning as pl
 
+    from bevmtl.models.multitask import MultiTaskModel
     from bevmtl.training import BEVMTLModule
 
     datamodule = build(cfg.data)
-    model, ckpt_cfg = load_model(cfg.ckpt_path, datamodule)
+    where = f"ckpt_path={cfg.ckpt_path}"
+    model, ckpt_cfg = load_model(cfg.ckpt_path, trusted=names(cfg.get("trusted_targets")))
+    require_model_type(model, MultiTaskModel, where)
+    assert isinstance(model, MultiTaskModel)
+    check_data(ckpt_cfg, datamodule, where)
     detection = (ckpt_cfg.get("tasks") or {}).get("detection")
     if detection and getattr(datamodule, "box_spec", False) is None:
         # the eval config has no tasks: take the detection classes from the checkpoint
@@ -112,7 +64,7 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     module = BEVMTLModule(model, optimizer=torch.optim.SGD, run_config=ckpt_cfg)
     split = cfg.split
     if split not in datamodule.splits:
-        raise ValueError(f"split={split!r} is not one of data.splits {sorted(datamodule.splits)}")
+        raise ConfigError(f"split={split!r} is not one of data.splits {sorted(datamodule.splits)}")
     datamodule.test_split = split
     datamodule.batch_size = int(cfg.batch_size)
     trainer = pl.Trainer(
@@ -191,7 +143,8 @@ def _table(metrics: dict[str, float]) -> str:
 
 @hydra.main(version_base="1.3", config_path="pkg://bevmtl.conf", config_name="eval")
 def main(cfg: DictConfig) -> None:
-    evaluate(cfg)
+    with cli_errors("bevmtl-eval"):
+        evaluate(cfg)
 
 
 register_resolvers()

@@ -22,6 +22,8 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig
 
+from bevmtl.checkpoint import names
+from bevmtl.cli.common import cli_errors
 from bevmtl.config import build, register_resolvers
 
 log = logging.getLogger("bevmtl.export")
@@ -36,7 +38,14 @@ def run_export(cfg: DictConfig) -> Any:
     datamodule = build(cfg.data)
     target = build(cfg.export)
     options = build(cfg.options)
-    result = export_checkpoint(cfg.ckpt_path, datamodule, cfg.out_dir, target, options)
+    result = export_checkpoint(
+        cfg.ckpt_path,
+        datamodule,
+        cfg.out_dir,
+        target,
+        options,
+        trusted_targets=names(cfg.get("trusted_targets")),
+    )
     for name, path in sorted(result.files.items()):
         log.info("wrote %s: %s", name, path)
     if result.table:
@@ -46,7 +55,8 @@ def run_export(cfg: DictConfig) -> Any:
 
 @hydra.main(version_base="1.3", config_path="pkg://bevmtl.conf", config_name="export")
 def main(cfg: DictConfig) -> None:
-    run_export(cfg)
+    with cli_errors("bevmtl-export"):
+        run_export(cfg)
 
 
 register_resolvers()

@@ -20,11 +20,13 @@ import statistics
 import time
 from pathlib import Path
 
+from bevmtl.cli.common import cli_errors
 from bevmtl.data.semantickitti import SemanticKITTISequence, read_scan, write_predictions
 
 __all__ = ["main"]
 
 
+@cli_errors("bevmtl-infer")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bevmtl-infer", description=__doc__.split("\n\n")[0])
     src = ap.add_mutually_exclusive_group(required=True)

@@ -28,6 +28,7 @@ from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import DictConfig
 
+from bevmtl.cli.common import cli_errors
 from bevmtl.config import register_resolvers
 from bevmtl.viz import frames_rgb, mask_rgb, save_png, upscale
 
@@ -102,8 +103,9 @@ def run(out: Path, overrides: list[str], pictures: int = 3) -> dict[str, Any]:
     }
 
 
+@cli_errors("bevmtl-preview")
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="bevmtl-main", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="bevmtl-preview", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("outputs/main"), help="output folder")
     ap.add_argument("--pictures", type=int, default=3, help="validation pictures to draw")
     ap.add_argument("overrides", nargs="*", help="Hydra overrides for training")

@@ -27,6 +27,7 @@ from typing import Any
 
 import yaml
 
+from bevmtl.cli.common import cli_errors
 from bevmtl.fileio import atomic_write_text
 
 __all__ = ["RunResult", "collect", "format_csv", "format_markdown", "main"]
@@ -206,6 +207,7 @@ def format_csv(runs: Sequence[RunResult], metrics: Sequence[str] | None = None) 
     return buf.getvalue()
 
 
+@cli_errors("bevmtl-report")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bevmtl-report", description=__doc__.splitlines()[0])
     ap.add_argument("sweep_dir", type=Path, help="a Hydra multirun folder (hydra.sweep.dir)")

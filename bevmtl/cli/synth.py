@@ -16,6 +16,7 @@ import dataclasses
 import sys
 from typing import Any
 
+from bevmtl.cli.common import cli_errors
 from bevmtl.data.synth import SynthConfig, SynthSequenceInfo, generate_dataset
 
 __all__ = ["build_parser", "main"]
@@ -96,6 +97,7 @@ def _report(info: SynthSequenceInfo) -> None:
     )
 
 
+@cli_errors("bevmtl-synth")
 def main(argv: list[str] | None = None) -> int:
     """Run ``bevmtl-synth``; returns the exit status (argument errors exit with status 2)."""
     parser = build_parser()

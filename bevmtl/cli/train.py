@@ -21,6 +21,7 @@ from typing import Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from bevmtl.cli.common import cli_errors
 from bevmtl.config import build, register_resolvers, to_plain
 from bevmtl.fileio import atomic_write_text
 
@@ -82,7 +83,8 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
 @hydra.main(version_base="1.3", config_path="pkg://bevmtl.conf", config_name="train")
 def main(cfg: DictConfig) -> float | None:
-    metrics = train(cfg)
+    with cli_errors("bevmtl-train"):
+        metrics = train(cfg)
     name = cfg.get("optimized_metric") or ""
     # the best checkpoint's score is the best value of the monitored metric (a sweep optimises
     # that, not the last epoch's)

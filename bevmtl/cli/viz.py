@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 
+from bevmtl.cli.common import cli_errors
 from bevmtl.config import build, register_resolvers
 from bevmtl.fileio import atomic_path
 from bevmtl.models.multitask import MultiTaskModel
@@ -35,9 +36,13 @@ __all__ = ["main", "render"]
 def _model(cfg: DictConfig, datamodule: Any) -> MultiTaskModel | None:
     if not cfg.get("ckpt_path"):
         return None
-    from bevmtl.cli.eval import load_model
+    from bevmtl.checkpoint import check_data, load_model, names, require_model_type
 
-    model: MultiTaskModel = load_model(cfg.ckpt_path, datamodule)[0]
+    where = f"ckpt_path={cfg.ckpt_path}"
+    model, config = load_model(cfg.ckpt_path, trusted=names(cfg.get("trusted_targets")))
+    require_model_type(model, MultiTaskModel, where)
+    check_data(config, datamodule, where)
+    assert isinstance(model, MultiTaskModel)
     return model
 
 
@@ -196,7 +201,8 @@ def _animate(cfg: DictConfig, dataset: Any, model: MultiTaskModel | None, out: P
 
 @hydra.main(version_base="1.3", config_path="pkg://bevmtl.conf", config_name="viz")
 def main(cfg: DictConfig) -> None:
-    render(cfg)
+    with cli_errors("bevmtl-viz"):
+        render(cfg)
 
 
 register_resolvers()

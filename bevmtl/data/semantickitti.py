@@ -27,6 +27,7 @@ import numpy.typing as npt
 
 from bevmtl.data.boxes import Boxes, read_boxes
 from bevmtl.data.labels import MotionLabelMap
+from bevmtl.errors import BEVMTLError
 from bevmtl.fileio import atomic_path, atomic_write_text
 
 __all__ = [
@@ -72,7 +73,7 @@ KITTI_TR_SEQ00 = np.array(
 )
 
 
-class DataError(ValueError):
+class DataError(BEVMTLError):
     """A data file that does not have the published format; the message names the file."""
 
 

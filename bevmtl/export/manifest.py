@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from bevmtl.data.bev import BEVEncoder
+from bevmtl.errors import BEVMTLError
 from bevmtl.export.graph import GraphIO, TensorSpec
 from bevmtl.fileio import atomic_write_text
 from bevmtl.geometry import BEVGrid
@@ -42,7 +43,7 @@ MANIFEST_VERSION = 1
 _REQUIRED = ("format_version", "grid", "channels", "num_frames", "inputs", "outputs", "variants")
 
 
-class ManifestError(ValueError):
+class ManifestError(BEVMTLError):
     """A manifest that is missing, unreadable or inconsistent with its files."""
 
 

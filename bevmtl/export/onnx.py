@@ -19,6 +19,7 @@ from typing import Any
 
 import torch
 
+from bevmtl.errors import BEVMTLError
 from bevmtl.export.graph import DeployableGraph, GraphIO, TensorSpec
 from bevmtl.fileio import atomic_path
 
@@ -37,7 +38,7 @@ EXPORTERS: tuple[str, ...] = ("torchscript", "dynamo")
 _ELEM_TYPES = {1: "float32", 10: "float16", 3: "int8", 2: "uint8", 7: "int64", 6: "int32"}
 
 
-class ExportError(ValueError):
+class ExportError(BEVMTLError):
     """An export setting or an exported file that is not what deployment needs."""
 
 

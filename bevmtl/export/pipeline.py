@@ -444,6 +444,7 @@ def export_checkpoint(
     out_dir: str | os.PathLike[str],
     target: ExportTarget | None = None,
     options: ExportOptions | None = None,
+    trusted_targets: Sequence[str] = (),
 ) -> ExportResult:
     """Export a bevmtl checkpoint (``bevmtl-export``): the model is rebuilt from the config
     stored in it and checked against ``datamodule``'s grid, channels and T first.
@@ -452,11 +453,11 @@ def export_checkpoint(
         CheckpointError: not a bevmtl checkpoint, weights that do not fit its model, a model
             that is not a ``MultiTaskModel``, or data that does not match.
     """
-    from bevmtl.cli.eval import CheckpointError, load_model
+    from bevmtl.checkpoint import check_data, load_model, require_model_type
 
-    model, cfg = load_model(Path(ckpt_path), datamodule)
-    if not isinstance(model, MultiTaskModel):
-        raise CheckpointError(
-            f"ckpt_path={ckpt_path}: holds a {type(model).__name__}, not a bevmtl MultiTaskModel"
-        )
+    where = f"ckpt_path={ckpt_path}"
+    model, cfg = load_model(Path(ckpt_path), trusted=trusted_targets)
+    require_model_type(model, MultiTaskModel, where)
+    check_data(cfg, datamodule, where)
+    assert isinstance(model, MultiTaskModel)
     return export_model(model, datamodule, out_dir, target, options, ckpt_path, cfg.get("model"))

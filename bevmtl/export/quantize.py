@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from bevmtl.errors import BEVMTLError
 from bevmtl.export.graph import GraphIO
 from bevmtl.export.onnx import check_onnx
 from bevmtl.fileio import atomic_path
@@ -42,7 +43,7 @@ CALIBRATION_METHODS: tuple[str, ...] = ("minmax", "entropy", "percentile")
 _CONV_OPS = ("Conv", "ConvTranspose")
 
 
-class CalibrationError(ValueError):
+class CalibrationError(BEVMTLError):
     """A calibration set that is missing, empty or does not fit the graph's inputs."""
 
 

@@ -17,6 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from bevmtl.errors import BEVMTLError
 from bevmtl.export.graph import DeployableGraph, GraphIO
 from bevmtl.export.onnx import read_io
 
@@ -33,7 +34,7 @@ __all__ = [
 BACKENDS: tuple[str, ...] = ("torch", "onnxruntime", "tensorrt")
 
 
-class InputShapeError(ValueError):
+class InputShapeError(BEVMTLError):
     """A window or graph input whose shape does not match the exported graph."""
 
 

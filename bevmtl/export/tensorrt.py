@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from bevmtl.errors import BEVMTLError
 from bevmtl.export.graph import GraphIO
 from bevmtl.export.onnx import read_io
 from bevmtl.export.runtime import InputShapeError, check_frames
@@ -24,7 +25,7 @@ from bevmtl.fileio import atomic_write_bytes
 __all__ = ["EngineError", "TensorRTBackend", "build_engine", "tensorrt_status"]
 
 
-class EngineError(ValueError):
+class EngineError(BEVMTLError):
     """A TensorRT engine that could not be built or does not fit the graph."""
 
 

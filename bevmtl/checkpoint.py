@@ -1,0 +1,340 @@
+"""Checkpoints as untrusted files: read them, rebuild their model from an allow-list, check fit.
+
+A bevmtl checkpoint is a Lightning checkpoint whose ``hyper_parameters["config"]`` holds the
+resolved run config; ``config["model"]`` is a Hydra node (``_target_`` entries) that rebuilds
+the ``MultiTaskModel``. The tensors load with ``torch.load(weights_only=True)``, but the config
+would still run code if it were handed to ``hydra.utils.instantiate`` as it is: a ``_target_``
+can name any importable callable (``shutil.copyfile``, ``builtins.open``, ``torch.load`` ...).
+So before anything is built, :func:`check_targets` walks the whole stored node (nested dicts,
+lists, ``_args_``, ``_partial_`` nodes) and refuses it unless every ``_target_`` is trusted:
+
+* **bevmtl's own layers**: a class defined in a ``bevmtl`` module (``bevmtl.models``,
+  ``bevmtl.heads``, ``bevmtl.tasks``, ``bevmtl.losses``, ...) that is a ``torch.nn.Module``, and
+  the value type ``bevmtl.geometry.BEVGrid``. Only modules named ``bevmtl`` or ``bevmtl.*`` are
+  imported to find out; bevmtl functions (file writers, CLIs) and data modules are refused.
+* **plugin targets**: the exact dotted names an installed package declares under the
+  ``bevmtl.trusted_targets`` entry-point group (see :data:`ENTRY_POINT_GROUP`), e.g. in its
+  ``pyproject.toml``::
+
+      [project.entry-points."bevmtl.trusted_targets"]
+      bev_semseg_task = "bev_semseg.task:BEVSemSegTask"
+      bev_semseg_head = "bev_semseg.head:BEVSemSegHead"
+
+  (``module:attribute`` is trusted as ``module.attribute``; nothing is imported to read it).
+* **the operator's word**: names passed as ``trusted`` here, i.e. ``trusted_targets=[...]`` on
+  the ``bevmtl-eval/-export/-viz`` command line or ``--trust-target`` of ``bevmtl-infer``.
+
+A stored string that still holds an OmegaConf interpolation (``${...}``) is refused too: a
+resolved config has none, and resolvers such as ``oc.create`` could build a node that the walk
+never saw. Every refusal is a :class:`CheckpointError` with one line naming the file, the key and
+the target, and how to allow it.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bevmtl.errors import BEVMTLError
+from bevmtl.geometry import BEVGrid
+
+__all__ = [
+    "ENTRY_POINT_GROUP",
+    "CheckpointError",
+    "build_model",
+    "check_data",
+    "check_state_dict",
+    "check_targets",
+    "grid_from_config",
+    "is_url",
+    "load_model",
+    "plugin_targets",
+    "read_checkpoint",
+]
+
+#: The entry-point group in which an installed plugin declares the ``_target_`` names it trusts.
+ENTRY_POINT_GROUP = "bevmtl.trusted_targets"
+
+#: Non-module bevmtl classes that a stored model config may build (plain value types).
+_VALUE_TYPES: tuple[type, ...] = (BEVGrid,)
+
+_HOW_TO_ALLOW = (
+    "a plugin declares its classes in the '{group}' entry-point group; an operator who trusts "
+    "this file passes trusted_targets=[{target}] (bevmtl-infer: --trust-target {target})"
+)
+
+
+class CheckpointError(BEVMTLError):
+    """A checkpoint that is missing, unreadable, untrusted or does not fit the model."""
+
+
+def is_url(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is a URL (``scheme://...``) rather than a local file."""
+    return "://" in str(path)
+
+
+# ----------------------------------------------------------------------------- reading
+
+
+def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The checkpoint dict at ``path``, read with ``torch.load(weights_only=True)``.
+
+    Checks that it is a dict with a ``state_dict`` of tensors; raises ``CheckpointError`` with
+    one line naming the file otherwise (missing, a folder, a URL, truncated, random bytes, a
+    pickled list, a foreign file).
+    """
+    if is_url(path):
+        raise CheckpointError(f"ckpt_path={path}: a URL; download the file and pass its path")
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"ckpt_path={p}: file not found")
+    try:
+        ckpt = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as err:  # torch raises several types for foreign or broken files
+        why = " ".join(str(err).split())[:200]
+        raise CheckpointError(f"ckpt_path={p}: not a loadable checkpoint ({why})") from err
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(
+            f"ckpt_path={p}: holds a {type(ckpt).__name__}, not a checkpoint dict"
+        )
+    state = ckpt.get("state_dict")
+    if not isinstance(state, Mapping) or not all(
+        isinstance(v, torch.Tensor) for v in state.values()
+    ):
+        raise CheckpointError(f"ckpt_path={p}: no 'state_dict' of tensors in it")
+    return ckpt
+
+
+def stored_config(ckpt: Mapping[str, Any], path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The run config stored in a checkpoint (``hyper_parameters["config"]``, with ``model``)."""
+    hparams = ckpt.get("hyper_parameters")
+    config = hparams.get("config") if isinstance(hparams, Mapping) else None
+    if not isinstance(config, dict) or not isinstance(config.get("model"), Mapping):
+        raise CheckpointError(f"ckpt_path={path}: no bevmtl model config in its hyper_parameters")
+    return config
+
+
+# ----------------------------------------------------------------------------- trust
+
+
+def plugin_targets() -> frozenset[str]:
+    """Dotted names declared by installed packages under :data:`ENTRY_POINT_GROUP`."""
+    from importlib.metadata import entry_points
+
+    names = set()
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        module, _, attr = ep.value.partition(":")
+        names.add(f"{module.strip()}.{attr.strip()}" if attr else module.strip())
+    return frozenset(names)
+
+
+def _is_own_layer(target: str) -> bool:
+    """Whether ``target`` names a bevmtl ``nn.Module`` class or value type (imports only
+    ``bevmtl`` modules to find out)."""
+    if target != "bevmtl" and not target.startswith("bevmtl."):
+        return False
+    parts = target.split(".")
+    for cut in range(len(parts) - 1, 0, -1):
+        module_name = ".".join(parts[:cut])
+        try:
+            obj: Any = importlib.import_module(module_name)
+        except ImportError:
+            continue
+        try:
+            for attr in parts[cut:]:
+                obj = getattr(obj, attr)
+        except AttributeError:
+            return False
+        break
+    else:
+        return False
+    if not isinstance(obj, type):
+        return False
+    home = getattr(obj, "__module__", "")
+    if home != "bevmtl" and not home.startswith("bevmtl."):
+        return False  # re-exported from elsewhere (torch, numpy, ...)
+    return issubclass(obj, (torch.nn.Module, *_VALUE_TYPES))
+
+
+def _walk(node: Any, key: str) -> Iterable[tuple[str, Any, Any]]:
+    """``(key, node, value)`` for every dict entry and list item below ``node``."""
+    if isinstance(node, Mapping):
+        for k, v in node.items():
+            sub = f"{key}.{k}" if key else str(k)
+            yield sub, node, v
+            yield from _walk(v, sub)
+    elif isinstance(node, (list, tuple)):
+        for i, v in enumerate(node):
+            sub = f"{key}[{i}]"
+            yield sub, node, v
+            yield from _walk(v, sub)
+
+
+def check_targets(
+    node: Any, where: str, key: str = "model", trusted: Iterable[str] = ()
+) -> list[str]:
+    """Refuse ``node`` (a stored config) unless every ``_target_`` in it is trusted.
+
+    Args:
+        node: the plain config (dicts, lists, scalars).
+        where: what to name in the error (``ckpt_path=...``).
+        key: the node's key in the stored config (for the error).
+        trusted: extra dotted names the operator trusts.
+
+    Returns:
+        The targets found, in walk order.
+
+    Raises:
+        CheckpointError: one line naming the key and target and how to allow it.
+    """
+    extra = frozenset(str(t) for t in trusted)
+    plugins: frozenset[str] | None = None
+    found = []
+    for sub, parent, value in _walk(node, key):
+        if isinstance(value, str) and "${" in value:
+            raise CheckpointError(
+                f"{where}: {sub} holds an unresolved interpolation {value[:80]!r}; a stored "
+                "config must be resolved"
+            )
+        if not (isinstance(parent, Mapping) and sub.endswith("._target_")):
+            continue
+        if not isinstance(value, str):
+            raise CheckpointError(f"{where}: {sub} must be a dotted name, got {value!r}")
+        found.append(value)
+        if value in extra or _is_own_layer(value):
+            continue
+        if plugins is None:
+            plugins = plugin_targets()
+        if value in plugins:
+            continue
+        raise CheckpointError(
+            f"{where}: {sub}={value!r} is not an allowed target; "
+            + _HOW_TO_ALLOW.format(group=ENTRY_POINT_GROUP, target=value)
+        )
+    return found
+
+
+# ----------------------------------------------------------------------------- rebuilding
+
+
+def build_model(
+    model_config: Mapping[str, Any], where: str, trusted: Iterable[str] = ()
+) -> torch.nn.Module:
+    """Rebuild a model from a stored (untrusted) config after :func:`check_targets`."""
+    from bevmtl.config import build
+
+    check_targets(model_config, where, "model", trusted)
+    try:
+        model: torch.nn.Module = build(dict(model_config))
+        return model
+    except Exception as err:
+        why = " ".join(str(err).split())[:300]
+        raise CheckpointError(f"{where}: its model config does not build ({why})") from err
+
+
+def check_state_dict(
+    model: torch.nn.Module, state: Mapping[str, torch.Tensor], where: str, prefix: str = ""
+) -> None:
+    """Raise one line naming the first missing, unexpected or misshapen tensor, if any.
+
+    ``prefix`` is stripped from the stored keys (Lightning stores ``model.<name>``).
+    """
+    stored = {k.removeprefix(prefix): v for k, v in state.items()}
+    own = model.state_dict()
+    missing = [k for k in own if k not in stored]
+    unexpected = [k for k in stored if k not in own]
+    shapes = [k for k in own if k in stored and tuple(stored[k].shape) != tuple(own[k].shape)]
+    problems = []
+    if missing:
+        problems.append(f"{len(missing)} missing (first {missing[0]})")
+    if unexpected:
+        problems.append(f"{len(unexpected)} unexpected (first {unexpected[0]})")
+    if shapes:
+        k = shapes[0]
+        problems.append(
+            f"{len(shapes)} of another shape (first {k}: stored {tuple(stored[k].shape)}, "
+            f"model {tuple(own[k].shape)})"
+        )
+    if problems:
+        raise CheckpointError(
+            f"{where}: weights do not fit the model: {'; '.join(problems)} tensors"
+        )
+
+
+def load_model(
+    path: str | os.PathLike[str], trusted: Iterable[str] = ()
+) -> tuple[torch.nn.Module, dict[str, Any]]:
+    """``(model in eval mode, its stored run config)`` rebuilt from a checkpoint.
+
+    Only allow-listed targets are built (module docstring); ``trusted`` adds the operator's.
+    Raises ``CheckpointError`` (one line) for every way the file can be wrong.
+    """
+    where = f"ckpt_path={path}"
+    ckpt = read_checkpoint(path)
+    config = stored_config(ckpt, path)
+    model = build_model(config["model"], where, trusted)
+    state = ckpt["state_dict"]
+    check_state_dict(model, state, where, prefix="model.")
+    model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
+    return model.eval(), config
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def grid_from_config(config: Mapping[str, Any], where: str) -> BEVGrid:
+    """The BEV grid a checkpoint was trained on (``config["data"]["grid"]``)."""
+    data = config.get("data")
+    grid = data.get("grid") if isinstance(data, Mapping) else None
+    if not isinstance(grid, Mapping):
+        raise CheckpointError(f"{where}: no data.grid in its stored config")
+    try:
+        return BEVGrid.from_dict(grid)
+    except BEVMTLError as err:
+        raise CheckpointError(f"{where}: stored data.grid: {err}") from err
+
+
+def check_data(config: Mapping[str, Any], datamodule: Any, where: str) -> None:
+    """Raise unless ``datamodule``'s grid, channels and T are those the checkpoint trained on."""
+    trained = config.get("data") or {}
+    now: dict[str, Any] = {
+        "num_frames": datamodule.num_frames,
+        "channels": list(datamodule.encoder.channels),
+    }
+    for key, value in now.items():
+        if key in trained and trained[key] != value:
+            raise CheckpointError(
+                f"{where}: trained with data.{key}={trained[key]}, configured {value}"
+            )
+    if "grid" in trained:
+        grid = grid_from_config(config, where)
+        if grid.to_dict() != datamodule.grid.to_dict():
+            raise CheckpointError(
+                f"{where}: trained on grid {_grid_text(grid)}, configured "
+                f"{_grid_text(datamodule.grid)}"
+            )
+
+
+def _grid_text(grid: BEVGrid) -> str:
+    return (
+        f"x {list(grid.x_range)} y {list(grid.y_range)} z {list(grid.z_range)} at "
+        f"{grid.resolution} m ({grid.H} x {grid.W})"
+    )
+
+
+def require_model_type(model: Any, cls: type, where: str) -> None:
+    """Raise unless ``model`` is a ``cls`` (one line)."""
+    if not isinstance(model, cls):
+        raise CheckpointError(
+            f"{where}: holds a {type(model).__name__}, not a bevmtl {cls.__name__}"
+        )
+
+
+def names(values: Sequence[Any] | None) -> tuple[str, ...]:
+    """Operator-trusted target names from a config list (``None`` -> none)."""
+    return tuple(str(v) for v in (values or ()))

@@ -1,0 +1,77 @@
+"""What every command-line tool shares: one-line errors.
+
+A bad input (a data file, a checkpoint, a grid, a manifest, an export setting, a config key) is
+reported as one line on stderr, ``bevmtl-<command>: error: <message naming the file or key>``,
+and the tool exits with code 2 (argparse's code for a usage error). Set ``BEVMTL_TRACEBACK=1``
+to get the full traceback instead, for debugging. Anything else (a bug) still raises with its
+traceback.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from collections.abc import Iterator
+
+from bevmtl.errors import BEVMTLError
+
+__all__ = ["EXIT_ERROR", "TRACEBACK_ENV", "cli_errors", "error_message"]
+
+#: The exit code of a command stopped by a bad input.
+EXIT_ERROR = 2
+#: The environment variable that shows the traceback of such an error.
+TRACEBACK_ENV = "BEVMTL_TRACEBACK"
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def error_message(err: BaseException) -> str | None:
+    """The one-line message of a project error, or None for anything else (a bug).
+
+    Hydra wraps errors raised while it instantiates a config (``InstantiationException``);
+    the project error that caused one is reported with the key Hydra names. OmegaConf errors
+    (a missing ``???`` value, a key that is not in the config) are config errors.
+    """
+    from omegaconf.errors import OmegaConfBaseException
+
+    seen: set[int] = set()
+    node: BaseException | None = err
+    while node is not None and id(node) not in seen:
+        seen.add(id(node))
+        if isinstance(node, BEVMTLError):
+            return _one_line(str(node))
+        node = node.__cause__ or node.__context__
+    try:
+        from hydra.errors import InstantiationException
+    except ImportError:  # pragma: no cover - hydra is a dependency
+        InstantiationException = ()  # type: ignore[assignment,misc]
+    if isinstance(err, InstantiationException):
+        cause = err.__cause__
+        text = _one_line(str(err))
+        if isinstance(cause, (ValueError, TypeError)):
+            key = text.rsplit("full_key:", 1)[-1].strip() if "full_key:" in text else ""
+            return f"{key}: {_one_line(str(cause))}" if key else _one_line(str(cause))
+        return text
+    if isinstance(err, OmegaConfBaseException):
+        return _one_line(str(err))
+    return None
+
+
+@contextlib.contextmanager
+def cli_errors(prog: str) -> Iterator[None]:
+    """Project errors raised inside become one line on stderr and exit code 2.
+
+    Use it as ``with cli_errors("bevmtl-eval"): ...`` inside a Hydra task function (Hydra would
+    otherwise print its own report), or as a decorator of an argparse ``main``.
+    """
+    try:
+        yield
+    except Exception as err:
+        message = error_message(err)
+        if message is None or os.environ.get(TRACEBACK_ENV, "") not in ("", "0"):
+            raise
+        print(f"{prog}: error: {message}", file=sys.stderr, flush=True)
+        raise SystemExit(EXIT_ERROR) from None
