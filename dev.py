@@ -23,6 +23,8 @@ ROOT = Path(__file__).resolve().parent
 VENV = Path(os.environ.get("BEVMTL_VENV", ROOT / ".venv"))
 STAMP = VENV / ".bevmtl-install-stamp"
 INPUTS = ("pyproject.toml", "constraints-dev.txt")
+#: Example plugin packages (examples/<name>/pyproject.toml), installed too: the tests run them.
+EXAMPLES = sorted(p.parent for p in (ROOT / "examples").glob("*/pyproject.toml"))
 
 
 def _bin(name: str) -> Path:
@@ -37,7 +39,8 @@ def _run(*cmd: str | os.PathLike[str]) -> None:
 
 def ensure_env() -> None:
     """Create .venv if missing; install bevmtl (editable, dev extras) when the inputs changed."""
-    digest = hashlib.sha256(b"".join((ROOT / f).read_bytes() for f in INPUTS)).hexdigest()
+    files = [ROOT / f for f in INPUTS] + [e / "pyproject.toml" for e in EXAMPLES]
+    digest = hashlib.sha256(b"".join(f.read_bytes() for f in files)).hexdigest()
     if not _bin("python").exists():
         print(f"creating virtual environment in {VENV}", flush=True)
         venv.EnvBuilder(with_pip=True, clear=True).create(VENV)
@@ -47,6 +50,8 @@ def ensure_env() -> None:
     # torch is pinned by the constraints file; an unpinned torch would pull a large CUDA build.
     _run(py, "-m", "pip", "install", "--quiet", "--upgrade", "pip", "setuptools", "wheel")
     _run(py, "-m", "pip", "install", "--quiet", "-c", "constraints-dev.txt", "-e", ".[dev]")
+    for example in EXAMPLES:  # plugins depend on bevmtl only, which is installed above
+        _run(py, "-m", "pip", "install", "--quiet", "--no-deps", "-e", example.relative_to(ROOT))
     STAMP.write_text(digest + "\n")
 
 

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,7 @@ from bevmtl.geometry import BEVGrid
 __all__ = [
     "ENTRY_POINT_GROUP",
     "CheckpointError",
+    "apply_trained_data",
     "build_model",
     "check_data",
     "check_state_dict",
@@ -96,7 +98,7 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     try:
         ckpt = torch.load(p, map_location="cpu", weights_only=True)
     except Exception as err:  # torch raises several types for foreign or broken files
-        why = " ".join(str(err).split())[:200]
+        why = " ".join(re.sub(r"\x1b\[[0-9;]*m", "", str(err)).split())[:200]
         raise CheckpointError(f"ckpt_path={p}: not a loadable checkpoint ({why})") from err
     if not isinstance(ckpt, dict):
         raise CheckpointError(
@@ -297,6 +299,31 @@ def grid_from_config(config: Mapping[str, Any], where: str) -> BEVGrid:
         return BEVGrid.from_dict(grid)
     except BEVMTLError as err:
         raise CheckpointError(f"{where}: stored data.grid: {err}") from err
+
+
+#: The data settings that shape the network's input: taken from the checkpoint, not retyped.
+TRAINED_DATA_KEYS: tuple[str, ...] = ("grid", "channels", "num_frames", "label_rule")
+
+
+def apply_trained_data(data_cfg: Any, config: Mapping[str, Any], where: str) -> None:
+    """Set the data config's grid, channels, T and label rule to the checkpoint's (in place).
+
+    ``data_cfg`` is the composed ``data`` node (a ``DictConfig``); the user chooses only where
+    the data is and which split, the checkpoint decides what the network sees. A mixed data
+    module's sources interpolate ``data.grid`` etc. and follow.
+    """
+    from omegaconf import OmegaConf, open_dict
+
+    trained = config.get("data")
+    if not isinstance(trained, Mapping):
+        raise CheckpointError(f"{where}: no data config in the checkpoint")
+    with open_dict(data_cfg):
+        for key in TRAINED_DATA_KEYS:
+            if key in trained:
+                value = trained[key]
+                data_cfg[key] = (
+                    OmegaConf.create(value) if isinstance(value, (dict, list)) else value
+                )
 
 
 def check_data(config: Mapping[str, Any], datamodule: Any, where: str) -> None:

@@ -1,17 +1,28 @@
-"""Streaming motion segmentation: one raw scan and its pose at a time.
+"""Streaming inference for any set of tasks: one raw scan and its pose at a time.
 
-``StreamingSegmenter.step(points, pose)`` keeps the past T-1 scans, builds the window
+``StreamingPredictor.step(points, pose)`` keeps the past T-1 scans, builds the window
 ``[t, t-1, ...]`` exactly as the data pipeline does (``Window`` + ``BEVEncoder.encode_window``:
 past scans compensated into frame t, padded with the earliest scan at the start of a stream, the
 same rasteriser and normalisation as training), runs the network on PyTorch, onnxruntime or
-TensorRT, and decodes with the motion task's rule (argmax) and ``points_from_cells``: per-point
-moving flags (points outside the grid, or non-finite, static) and the BEV mask of frame t.
+TensorRT, and hands every task its raw outputs: the task decodes them (``Task.decode``, the path
+training and evaluation use) and back-projects per-point values (``Task.point_outputs``).
 
-    seg = StreamingSegmenter.from_export("outputs/export", precision="int8_cpu", threads=2)
+    pred = StreamingPredictor.from_export("outputs/export", precision="int8_cpu", threads=2)
     for points, pose in scans:          # (N, 4) x, y, z [m], remission; (4, 4) LiDAR pose
-        result = seg.step(points, pose)
-        result.moving                   # (N,) bool
-        result.mask                     # (H, W) bool, rows along x, columns along y
+        result = pred.step(points, pose)
+        result.points["motion"]["moving"]      # (N,) bool per input point
+        result.decoded["motion"]["moving"]     # (H, W) bool, rows along x, columns along y
+        result.decoded["detection"]["boxes"]   # (D, 7) where a detection task is exported
+
+Non-finite input: points with a NaN or inf (x, y, z or remission) are left out of the window,
+get the cell index -1 (outside the grid) for the per-point outputs and are counted in
+``StreamResult.dropped``. A scan with no finite point at all (or no point) is a sensor or file
+fault, not an empty scene: ``step`` raises ``DataError`` and leaves the stream as it was (the
+next scan's window uses the history from before it).
+
+The tasks come from the checkpoint or from the export's manifest (its stored model config,
+rebuilt through the allow-list of ``bevmtl.checkpoint``; only their decoding runs). Importing
+this module loads neither Lightning, Hydra nor torchmetrics.
 """
 
 from __future__ import annotations
@@ -19,54 +30,73 @@ from __future__ import annotations
 import os
 import time
 from collections import deque
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 import torch
 
 from bevmtl.data.bev import BEVEncoder
-from bevmtl.data.labels import MOVING
-from bevmtl.data.semantickitti import Frame, Window
-from bevmtl.export.graph import output_name
+from bevmtl.data.semantickitti import DataError, Frame, Window
 from bevmtl.export.runtime import Backend, TorchBackend, open_backend
-from bevmtl.tasks.motion import points_from_cells
 
-__all__ = ["StreamResult", "StreamingSegmenter"]
+if TYPE_CHECKING:
+    from bevmtl.models.multitask import MultiTaskModel
+
+__all__ = ["StreamResult", "StreamingPredictor", "StreamingSegmenter"]
 
 
 @dataclass(frozen=True)
 class StreamResult:
-    """The segmentation of one scan.
+    """What every task predicts for one scan.
 
     Attributes:
-        moving: ``(N,) bool`` per input point (static outside the grid or where non-finite).
-        mask: ``(H, W) bool`` moving cells of frame t (rows along x, columns along y).
-        cells: ``(N,) int64`` flat cell index of each point, ``-1`` outside the grid.
-        logits: ``(2, H, W) float32`` raw motion logits of frame t.
+        decoded: task -> its ``decode`` output for this scan (numpy, batch dimension removed;
+            e.g. motion ``moving (H, W) bool``, detection ``boxes (D, 7)``, ``scores (D,)``).
+        points: task -> its per-point outputs ``{key: (N, ...)}`` for every input point
+            (points outside the grid or non-finite take the task's value for cell -1).
+        raw: graph output name -> raw map with the batch dimension removed (``(K, H, W)``).
+        cells: ``(N,) int64`` flat cell index of each input point, ``-1`` outside the grid or
+            non-finite.
         padded: ``(T,) bool`` which past frames repeat the earliest scan (stream start).
         timings_ms: ``preprocess``, ``model`` and ``decode`` wall times.
+        dropped: input points with a NaN or inf that were left out.
     """
 
-    moving: npt.NDArray[np.bool_]
-    mask: npt.NDArray[np.bool_]
+    decoded: dict[str, dict[str, np.ndarray]]
+    points: dict[str, dict[str, np.ndarray]]
+    raw: dict[str, np.ndarray]
     cells: npt.NDArray[np.int64]
-    logits: npt.NDArray[np.float32]
     padded: tuple[bool, ...]
     timings_ms: dict[str, float] = field(default_factory=dict)
+    dropped: int = 0
 
 
-class StreamingSegmenter:
-    """Per-scan motion segmentation with a rolling buffer of the past ``T - 1`` scans.
+def _output_groups(tasks: Sequence[str], names: Sequence[str]) -> dict[str, dict[str, str]]:
+    """task -> {key: graph output name} for outputs named ``<task>_<key>`` (the longest task
+    name that prefixes an output wins, so task names may contain underscores)."""
+    groups: dict[str, dict[str, str]] = {t: {} for t in tasks}
+    for name in names:
+        owners = [t for t in tasks if name.startswith(f"{t}_")]
+        if owners:
+            task = max(owners, key=len)
+            groups[task][name[len(task) + 1 :]] = name
+    return groups
+
+
+class StreamingPredictor:
+    """Per-scan inference with a rolling buffer of the past ``T - 1`` scans.
 
     Args:
         backend: runs the graph on ``(T, C, H, W)`` windows (``bevmtl.export.runtime``).
         encoder: the training rasteriser (grid, channels, normalisation).
         num_frames: ``T``.
+        model: the ``MultiTaskModel`` whose tasks decode the backend's outputs (its weights are
+            not used with an ONNX/TensorRT backend).
         compensate: map past scans into frame t with the poses (as in training).
-        task: the motion task's name (its output is ``<task>_logits``).
     """
 
     def __init__(
@@ -74,8 +104,8 @@ class StreamingSegmenter:
         backend: Backend,
         encoder: BEVEncoder,
         num_frames: int,
+        model: MultiTaskModel,
         compensate: bool = True,
-        task: str = "motion",
     ) -> None:
         if num_frames < 1:
             raise ValueError(f"num_frames must be >= 1, got {num_frames}")
@@ -84,9 +114,14 @@ class StreamingSegmenter:
             raise ValueError(
                 f"backend takes windows {backend.io.frame_shape}, the encoder and T give {want}"
             )
-        self.output = output_name(task, "logits")
-        if self.output not in backend.io.output_names:
-            raise ValueError(f"backend has no output {self.output!r} ({backend.io.output_names})")
+        self.model = model
+        self.tasks = dict(model.named_tasks())
+        self.groups = _output_groups(list(self.tasks), backend.io.output_names)
+        empty = [t for t, keys in self.groups.items() if not keys]
+        if empty:
+            raise ValueError(
+                f"backend has no output of task(s) {empty} (outputs {backend.io.output_names})"
+            )
         self.backend = backend
         self.encoder = encoder
         self.num_frames = num_frames
@@ -104,15 +139,26 @@ class StreamingSegmenter:
         precision: str = "fp32",
         threads: int | None = None,
         device: str = "cuda",
-    ) -> StreamingSegmenter:
-        """A segmenter for an export folder: preprocessing from its ``manifest.json``, the
+        trusted_targets: Sequence[str] = (),
+    ) -> StreamingPredictor:
+        """A predictor for an export folder: preprocessing from its ``manifest.json``, the tasks
+        from its stored model config (allow-listed targets only, ``bevmtl.checkpoint``), the
         network from its ``precision`` variant on ``backend`` (``onnxruntime`` or
         ``tensorrt``)."""
-        from bevmtl.export.manifest import encoder_from_manifest, read_manifest
+        from bevmtl.checkpoint import build_model, require_model_type
+        from bevmtl.export.manifest import ManifestError, encoder_from_manifest, read_manifest
+        from bevmtl.models.multitask import MultiTaskModel
 
         manifest = read_manifest(export_dir)
         runner = open_backend(export_dir, backend, precision, threads=threads, device=device)
-        return cls(runner, encoder_from_manifest(manifest), int(manifest["num_frames"]))
+        where = f"{export_dir}/manifest.json"
+        if not isinstance(manifest.get("model"), dict) or not manifest["model"]:
+            raise ManifestError(f"{where}: no model config: re-export with this bevmtl")
+        with torch.device("cpu"):
+            model = build_model(manifest["model"], where, trusted_targets)
+        require_model_type(model, MultiTaskModel, where)
+        assert isinstance(model, MultiTaskModel)
+        return cls(runner, encoder_from_manifest(manifest), int(manifest["num_frames"]), model)
 
     @classmethod
     def from_checkpoint(
@@ -122,19 +168,18 @@ class StreamingSegmenter:
         threads: int | None = None,
         half: bool = False,
         trusted_targets: Sequence[str] = (),
-    ) -> StreamingSegmenter:
-        """A PyTorch segmenter from a bevmtl checkpoint; grid, channels, label rule and T come
+    ) -> StreamingPredictor:
+        """A PyTorch predictor from a bevmtl checkpoint; grid, channels, label rule and T come
         from the config stored in it. Only allow-listed targets are built (``bevmtl.checkpoint``;
         ``trusted_targets`` adds the caller's); raises ``CheckpointError`` for a foreign,
         untrusted or broken file."""
-        from pathlib import Path
-
         from bevmtl.checkpoint import grid_from_config, load_model, require_model_type
         from bevmtl.models.multitask import MultiTaskModel
 
         where = f"ckpt_path={ckpt_path}"
         model, cfg = load_model(Path(ckpt_path), trusted=trusted_targets)
         require_model_type(model, MultiTaskModel, where)
+        assert isinstance(model, MultiTaskModel)
         data = cfg.get("data", {})
         grid = grid_from_config(cfg, where)
         kwargs = {k: data[k] for k in ("channels", "label_rule") if k in data}
@@ -142,7 +187,7 @@ class StreamingSegmenter:
         t = int(data.get("num_frames", 3))
         shape = (t, encoder.num_channels, *grid.shape)
         runner = TorchBackend.from_model(model, shape, device=device, threads=threads, half=half)
-        return cls(runner, encoder, t)
+        return cls(runner, encoder, t, model)
 
     # ------------------------------------------------------------------ streaming
 
@@ -157,14 +202,32 @@ class StreamingSegmenter:
 
     def window(self, points: Any, pose: Any) -> tuple[Window, npt.NDArray[np.bool_]]:
         """The window ending at this scan (past scans from the buffer, padded at the start),
-        and which input points are finite. Does not advance the stream."""
+        and ``(N,) bool`` which input points are finite. Does not advance the stream.
+
+        Args:
+            points: ``(N, >=4)`` x, y, z [m] (this scan's LiDAR frame), remission.
+            pose: ``(4, 4)`` LiDAR pose of the scan in the world frame (metres).
+
+        Raises:
+            DataError: a wrong shape, a non-finite pose, or a scan without a finite point.
+        """
         pts = np.asarray(points)
         if pts.ndim != 2 or pts.shape[1] < 4:
-            raise ValueError(f"points must be (N, 4) x, y, z, remission; got {pts.shape}")
+            raise DataError(f"points must be (N, 4) x, y, z, remission; got {pts.shape}")
         tf = np.asarray(pose, dtype=np.float64)
         if tf.shape != (4, 4) or not np.isfinite(tf).all():
-            raise ValueError(f"pose must be a finite (4, 4) LiDAR pose, got shape {tf.shape}")
-        finite = np.isfinite(pts[:, :4]).all(axis=1)
+            raise DataError(f"pose must be a finite (4, 4) LiDAR pose, got shape {tf.shape}")
+        if np.isfinite(pts[:, :4]).all():  # one fast pass; the row mask only when needed
+            finite = np.ones(len(pts), dtype=bool)
+        else:
+            finite = np.isfinite(pts[:, :4]).all(axis=1)
+        if not finite.any():
+            raise DataError(
+                f"scan of {len(pts)} points has no finite point (x, y, z, remission all NaN/inf "
+                "or no point at all): a sensor or file fault; the stream was not advanced"
+                if len(pts)
+                else "scan has no point: a sensor or file fault; the stream was not advanced"
+            )
         kept = pts[:, :4] if finite.all() else pts[finite, :4]
         current = Frame(np.ascontiguousarray(kept, dtype=np.float32), None, None)
         past = list(reversed(self._past))  # newest first
@@ -192,38 +255,64 @@ class StreamingSegmenter:
             points: ``(N, 4)`` x, y, z [m] in this scan's LiDAR frame, remission in [0, 1].
             pose: ``(4, 4)`` LiDAR pose of the scan in a fixed world frame (metres), e.g.
                 ``SemanticKITTISequence.poses[i]``.
+
+        Raises:
+            DataError: see ``window``; the stream history is then unchanged.
         """
         t0 = time.perf_counter()
         window, finite = self.window(points, pose)
         enc = self.encoder.encode_window(window, compensate=self.compensate, out=self._buffer)
         t1 = time.perf_counter()
-        logits = self.backend.run(enc.bev)[self.output]
+        raw = self.backend.run(enc.bev)
         t2 = time.perf_counter()
+        if finite.all():
+            cells = enc.cells
+        else:
+            cells = np.full(len(finite), -1, dtype=np.int64)
+            cells[finite] = enc.cells
+        decoded: dict[str, dict[str, np.ndarray]] = {}
+        points_out: dict[str, dict[str, np.ndarray]] = {}
         threads = torch.get_num_threads()
         try:  # a few hundred thousand elements: a thread pool only adds wake-up latency
             torch.set_num_threads(1)
-            mask = (torch.from_numpy(logits).argmax(dim=1) == MOVING)[0]
-            moving_in = points_from_cells(mask, torch.from_numpy(enc.cells)).numpy()
+            with torch.inference_mode():
+                cell_index = torch.from_numpy(cells)
+                for name, task in self.tasks.items():
+                    outputs = {k: torch.from_numpy(raw[n]) for k, n in self.groups[name].items()}
+                    one = {k: v[0] for k, v in task.decode(outputs).items()}
+                    decoded[name] = {k: v.numpy() for k, v in one.items()}
+                    points_out[name] = {
+                        k: v.numpy() for k, v in task.point_outputs(one, cell_index).items()
+                    }
         finally:
             torch.set_num_threads(threads)
-        if finite.all():
-            moving, cells = moving_in, enc.cells
-        else:
-            moving = np.zeros(len(finite), dtype=bool)
-            moving[finite] = moving_in
-            cells = np.full(len(finite), -1, dtype=np.int64)
-            cells[finite] = enc.cells
         self._past.append((window.frames[0], window.poses[0]))
         t3 = time.perf_counter()
         return StreamResult(
-            moving=moving,
-            mask=mask.numpy(),
+            decoded=decoded,
+            points=points_out,
+            raw={name: value[0] for name, value in raw.items()},
             cells=cells,
-            logits=logits[0],
             padded=window.padded,
             timings_ms={
                 "preprocess": (t1 - t0) * 1e3,
                 "model": (t2 - t1) * 1e3,
                 "decode": (t3 - t2) * 1e3,
             },
+            dropped=int(len(finite) - np.count_nonzero(finite)),
         )
+
+    def write(self, result: StreamResult, meta: Mapping[str, Any], root: Path) -> list[Path]:
+        """Every task's prediction files of one scan under ``root`` (``Task.write_predictions``;
+        ``meta``: ``sequence`` and ``frame``), e.g. motion's
+        ``root/sequences/<seq>/predictions/<frame>.label``. Returns the paths written."""
+        written: list[Path] = []
+        for name, task in self.tasks.items():
+            decoded = {k: torch.from_numpy(np.asarray(v)) for k, v in result.decoded[name].items()}
+            points = {k: torch.from_numpy(np.asarray(v)) for k, v in result.points[name].items()}
+            written += task.write_predictions(decoded, points, meta, root)
+        return written
+
+
+#: The earlier name of ``StreamingPredictor`` (it segmented motion only).
+StreamingSegmenter = StreamingPredictor

@@ -10,17 +10,21 @@ Only plain Python values go into ``hparams``, so checkpoints load with
 
 from __future__ import annotations
 
+import os
+import socket
 import warnings
 from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
 from typing import Any
 
 import pytorch_lightning as pl
 import torch
+from lightning_fabric.plugins.io.torch_io import TorchCheckpointIO
 from torch import nn
 
 from bevmtl.models.multitask import MultiTaskModel
 
-__all__ = ["BEVMTLModule"]
+__all__ = ["AtomicCheckpointIO", "BEVMTLModule", "remove_stale_temporaries"]
 
 OptimizerFactory = Callable[[Iterable[nn.Parameter]], torch.optim.Optimizer]
 SchedulerFactory = Callable[[torch.optim.Optimizer], Any]
@@ -70,15 +74,15 @@ class BEVMTLModule(pl.LightningModule):
     # ------------------------------------------------------------------ set-up
 
     def setup(self, stage: str) -> None:
-        """Hand the training split's class frequencies to tasks that weight their loss."""
-        dm = getattr(self.trainer, "datamodule", None)
-        if stage != "fit" or dm is None or not hasattr(dm, "class_frequencies"):
-            return
-        freqs = dm.class_frequencies()
+        """Let every task read the training data's statistics (``Task.prepare_fit``), and make
+        the metric collections before Lightning moves the model to its device."""
         for _, task in self.model.named_tasks():
-            setter = getattr(task, "set_class_frequencies", None)
-            if setter is not None:
-                setter(freqs)
+            task.metrics_for("train")
+        dm = getattr(self.trainer, "datamodule", None)
+        if stage != "fit" or dm is None:
+            return
+        for _, task in self.model.named_tasks():
+            task.prepare_fit(dm)
 
     def configure_optimizers(self) -> Any:
         opt = self.optimizer_factory(self.model.parameters())
@@ -112,17 +116,8 @@ class BEVMTLModule(pl.LightningModule):
             logs = {f"{stage}/{name}/{k}": v.detach() for k, v in terms.items()}
             logs[f"{stage}/{name}/loss"] = task_loss.detach()
             self.log_dict(logs, on_step=stage == "train", on_epoch=True, batch_size=batch_size)
-            if stage != "train" or getattr(task, "metrics_on_train", True):
+            if stage != "train" or task.metrics_on_train:
                 task.update_metrics(stage, out, targets)
-                stage_metrics = task.metrics[stage] if getattr(task, "metrics", None) else {}
-                for metric_name, metric in stage_metrics.items():
-                    self.log(
-                        f"{stage}/{name}/{metric_name}",
-                        metric,
-                        on_step=False,
-                        on_epoch=True,
-                        batch_size=batch_size,
-                    )
         self.log(
             f"{stage}/loss",
             total.detach(),
@@ -137,25 +132,21 @@ class BEVMTLModule(pl.LightningModule):
         return self._step(batch, "train")
 
     def _log_summaries(self, stage: str) -> None:
-        """Compute, log and reset the dict-valued epoch metrics of every task (detection AP).
+        """Compute, log and reset every task's metrics of ``stage`` (``Task.summarize``).
 
         Every rank calls this (``compute`` synchronises the metric states across DDP ranks),
-        so each logs the same values: no ``sync_dist`` needed.
+        so each logs the same values: no ``sync_dist`` needed. A task that saw no sample with
+        its labels on this rank still takes part (a mixed dataset).
         """
         for name, task in self.model.named_tasks():
-            summaries = getattr(task, "summary_metrics", None)
-            if summaries is None or stage not in summaries:
+            if stage == "train" and not task.metrics_on_train:
                 continue
-            if stage == "train" and not getattr(task, "metrics_on_train", True):
-                continue
-            for metric in summaries[stage].values():
-                # Computed even where this rank saw no sample of the task (a mixed dataset):
-                # compute() is a collective under DDP, so every rank must take part.
-                with warnings.catch_warnings():
-                    warnings.filterwarnings("ignore", message=".*compute.*before.*update.*")
-                    values = metric.compute()
-                self.log_dict({f"{stage}/{name}/{k}": v for k, v in values.items()})
-                metric.reset()
+            metrics = task.metrics_for(stage)
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=".*compute.*before.*update.*")
+                values = task.summarize(metrics)
+            self.log_dict({f"{stage}/{name}/{k}": v.float() for k, v in values.items()})
+            metrics.reset()
 
     def on_train_epoch_end(self) -> None:
         self._log_summaries("train")
@@ -175,3 +166,62 @@ class BEVMTLModule(pl.LightningModule):
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
         outputs = self.model(batch)
         return {name: task.decode(outputs[name]) for name, task in self.model.named_tasks()}
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning checkpoint I/O that never leaves a truncated checkpoint or unpickles one.
+
+    ``save_checkpoint`` writes ``.<name>.<host>.<pid>.tmp`` beside the target, fsyncs it and
+    renames it onto the target (``os.replace``: atomic on one filesystem), so a process killed
+    mid-save leaves the previous checkpoint intact. Temporary files that such a kill left behind
+    (this host, a process that no longer runs) are removed by the next save in that folder.
+    ``load_checkpoint`` always reads with ``weights_only=True``: a resumed or tested checkpoint
+    cannot run code.
+    """
+
+    def save_checkpoint(
+        self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None
+    ) -> None:
+        if storage_options is not None:
+            raise TypeError(
+                "AtomicCheckpointIO.save_checkpoint takes no storage_options, got "
+                f"{storage_options!r}"
+            )
+        final = Path(path)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        remove_stale_temporaries(final.parent)
+        tmp = final.with_name(f".{final.name}.{_HOST}.{os.getpid()}.tmp")
+        try:
+            with open(tmp, "wb") as f:
+                torch.save(checkpoint, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, final)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+
+    def load_checkpoint(
+        self, path: Any, map_location: Any | None = None, weights_only: bool | None = None
+    ) -> dict[str, Any]:
+        return super().load_checkpoint(path, map_location=map_location, weights_only=True)
+
+
+_HOST = socket.gethostname().replace(".", "_") or "host"
+
+
+def remove_stale_temporaries(folder: Path) -> list[Path]:
+    """Delete ``.*.<host>.<pid>.tmp`` checkpoint temporaries of dead processes of this host."""
+    removed = []
+    for tmp in folder.glob(f".*.{_HOST}.*.tmp"):
+        pid_text = tmp.name.rsplit(".", 2)[-2]
+        if not pid_text.isdigit() or int(pid_text) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid_text), 0)
+        except ProcessLookupError:
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+        except PermissionError:  # alive, another user's
+            continue
+    return removed

@@ -4,6 +4,7 @@
 defaults:
   - paths: default
   - data: synthetic
+  - grid: paper          # data.grid (conf/grid: paper 480 x 320, small 128 x 96)
   - trainer: cpu
   - hydra: default
   - _self_

@@ -6,7 +6,9 @@
 defaults:
   - paths: default
   - data: synthetic
+  - grid: paper          # data.grid (conf/grid: paper 480 x 320, small 128 x 96)
   - export: jetson_xavier
+  - export_options@options: default   # conf/export_options: options.<key>=...
   - hydra: default
   - _self_
 
@@ -16,23 +18,3 @@ ckpt_path: ???
 # layers and installed plugins' declared ones (bevmtl.checkpoint): only for files you trust
 trusted_targets: []
 out_dir: ${paths.output_dir}
-
-options:
-  _target_: bevmtl.export.pipeline.ExportOptions
-  opset: 17                 # TensorRT 8.5/8.6 parse up to opset 17
-  ir_version: 8             # onnx IR of opset 17; older parsers reject newer IR versions
-  exporter: torchscript     # or dynamo (needs the onnxscript package)
-  parity_split: null        # null: data.val_split
-  parity_windows: 8
-  parity_atol: 1.0e-4       # max abs logit difference onnxruntime vs PyTorch; null: report only
-  calibration_split: null   # null: data.train_split
-  calibration_windows: 64
-  calibrate_method: minmax  # minmax, entropy, percentile
-  keep_float: [first, output]
-  per_channel: true
-  evaluate: true
-  eval_split: null          # null: data.val_split
-  eval_windows: null        # null: every window of the split
-  latency_repeat: 20
-  threads: 2
-  build_engines: true       # where TensorRT and a CUDA GPU are present

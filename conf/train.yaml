@@ -6,6 +6,7 @@ defaults:
   - _self_
   - paths: default
   - data: synthetic
+  - grid: paper          # data.grid (conf/grid: paper 480 x 320, small 128 x 96)
   - augment: none
   - backbone: none
   - task: [motion]
@@ -25,8 +26,11 @@ seed: 42
 # true makes every op deterministic (Lightning sets torch.use_deterministic_algorithms);
 # "warn" on GPU where some kernels have no deterministic version.
 deterministic: false
-# resume: a checkpoint path (e.g. outputs/train/<run>/checkpoints/last.ckpt)
+# resume: a checkpoint path (e.g. outputs/train/<run>/checkpoints/last.ckpt); it is read with
+# weights_only=True and its weights must fit the configured model
 ckpt_path: null
+# resuming from a URL (Lightning downloads it) must be asked for
+ckpt_allow_url: false
 # the metric a sweep optimises and the checkpoint callback monitors
 optimized_metric: val/motion/bev_iou
 # evaluate the best checkpoint on the test split after fitting

@@ -20,9 +20,11 @@ cells, score threshold, back to metres in the LiDAR frame.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -30,8 +32,8 @@ from torchmetrics import MetricCollection
 
 from bevmtl.geometry import BEVGrid
 
+from .base import DataRequest, Drawing, Task
 from .detection_metrics import BEVIoUAP, CenterDistanceAP
-from .motion import STAGES, StageMetrics
 
 __all__ = ["KeypointDetectionTask", "gaussian_radius", "yaw_to_bin"]
 
@@ -84,11 +86,13 @@ def _gather(maps: Tensor, index: Tensor) -> Tensor:
     return flat.gather(2, index[:, None, :].expand(b, c, index.shape[1])).transpose(1, 2)
 
 
-class KeypointDetectionTask(nn.Module):
+class KeypointDetectionTask(Task):
     """Object-centre detection on the backbone's stride-1 features (see the module docstring).
 
     Args:
-        head: ``bevmtl.heads.KeypointHead`` (its ``num_classes`` = ``len(classes)``).
+        head: ``bevmtl.heads.KeypointHead`` (its ``num_classes`` = ``len(classes)``), or a
+            factory of one (a Hydra ``_partial_``) that ``bind`` calls with the backbone's
+            ``feature_key`` width and ``len(classes)``.
         grid: the BEV grid the batch is rasterised on (cells -> metres).
         classes: class names, in heatmap order (box labels index into them).
         loss_weights: term -> weight (terms ``heatmap, offset, z, size, yaw_bin, yaw_res``).
@@ -100,15 +104,10 @@ class KeypointDetectionTask(nn.Module):
         iou_classes, iou_thresholds: classes and BEV IoU thresholds of the rotated-box AP.
         metrics_on_train: whether training updates the AP metrics (off: they cost a decode).
 
-    Attributes:
-        summary_metrics: stage -> ``MetricCollection`` of dict-valued AP metrics
-            (``center_ap``: ``ap_<class>_<thr>m`` and means; ``iou_ap``: ``ap_<class>_iou<thr>``);
-            the training module computes and logs them at the end of each epoch as
-            ``<stage>/detection/<key>``.
+    Metrics (``metric_set``): dict-valued AP metrics, ``center_ap`` (``ap_<class>_<thr>m`` and
+    means) and ``iou_ap`` (``ap_<class>_iou<thr>``), computed from the whole epoch's detections
+    and logged as ``<stage>/<task>/<key>``.
     """
-
-    name = "detection"
-    metrics = None  # no per-step scalar metrics: AP needs the whole epoch
 
     def __init__(
         self,
@@ -127,19 +126,15 @@ class KeypointDetectionTask(nn.Module):
         iou_thresholds: Sequence[float] = (0.5, 0.7),
         metrics_on_train: bool = False,
     ) -> None:
-        super().__init__()
-        self.head = head
+        super().__init__(metrics_on_train)
+        self._head: nn.Module | Callable[..., nn.Module] = head
         self.grid = grid
         self.classes = tuple(classes)
         if not self.classes:
             raise ValueError("KeypointDetectionTask.classes is empty")
-        head_classes = getattr(head, "num_classes", len(self.classes))
-        if head_classes != len(self.classes):
-            raise ValueError(
-                f"KeypointDetectionTask: head has {head_classes} heatmaps for {len(self.classes)} "
-                f"classes {list(self.classes)}"
-            )
-        self.num_yaw_bins = int(getattr(head, "num_yaw_bins", 8))
+        self.feature_key = feature_key
+        if isinstance(head, nn.Module):
+            self._set_head(head)
         weights = dict(loss_weights or {})
         unknown = sorted(set(weights) - set(LOSS_TERMS))
         if unknown:
@@ -153,23 +148,54 @@ class KeypointDetectionTask(nn.Module):
             )
         self.min_radius, self.gaussian_overlap = int(min_radius), float(gaussian_overlap)
         self.top_k, self.score_threshold = int(top_k), float(score_threshold)
-        self.nms_kernel, self.feature_key = int(nms_kernel), feature_key
-        self.metrics_on_train = metrics_on_train
+        self.nms_kernel = int(nms_kernel)
         missing = [c for c in iou_classes if c not in self.classes]
         if missing:
             raise ValueError(f"iou_classes {missing} not among classes {list(self.classes)}")
+        self.center_thresholds = tuple(float(t) for t in center_thresholds)
+        self.iou_classes = tuple(iou_classes)
+        self.iou_thresholds = tuple(float(t) for t in iou_thresholds)
 
-        def collection() -> MetricCollection:
-            return MetricCollection(
-                {
-                    "center_ap": CenterDistanceAP(self.classes, tuple(center_thresholds)),
-                    "iou_ap": BEVIoUAP(
-                        self.classes, tuple(iou_thresholds), evaluate=tuple(iou_classes)
-                    ),
-                }
+    def _set_head(self, head: nn.Module) -> None:
+        head_classes = getattr(head, "num_classes", len(self.classes))
+        if head_classes != len(self.classes):
+            raise ValueError(
+                f"KeypointDetectionTask: head has {head_classes} heatmaps for {len(self.classes)} "
+                f"classes {list(self.classes)}"
             )
+        self.head = head
+        self._head = head
+        self.num_yaw_bins = int(getattr(head, "num_yaw_bins", 8))
 
-        self.summary_metrics = StageMetrics({stage: collection() for stage in STAGES})
+    def bind(self, backbone_channels: Mapping[str, int] | None) -> None:
+        """Build the head from its factory: ``in_channels`` from the backbone's
+        ``feature_key`` map, ``num_classes`` from ``classes``."""
+        if isinstance(self._head, nn.Module):
+            return
+        if backbone_channels is None or self.feature_key not in backbone_channels:
+            raise ValueError(
+                f"the detection task needs the backbone's {self.feature_key!r} features: "
+                "select a backbone (backbone=bevdetnet)"
+            )
+        self._set_head(
+            self.make_head(
+                self._head,
+                in_channels=int(backbone_channels[self.feature_key]),
+                num_classes=len(self.classes),
+            )
+        )
+
+    def metric_set(self) -> MetricCollection:
+        return MetricCollection(
+            {
+                "center_ap": CenterDistanceAP(self.classes, self.center_thresholds),
+                "iou_ap": BEVIoUAP(self.classes, self.iou_thresholds, evaluate=self.iou_classes),
+            }
+        )
+
+    def data_request(self) -> DataRequest:
+        """Boxes of this task's classes in every sample that has a source of them."""
+        return DataRequest(box_classes=self.classes)
 
     # ------------------------------------------------------------------ forward
 
@@ -342,20 +368,69 @@ class KeypointDetectionTask(nn.Module):
         return out
 
     @torch.no_grad()
-    def update_metrics(
-        self, stage: str, outputs: Mapping[str, Tensor], targets: Mapping[str, Any] | None
+    def update(
+        self, metrics: MetricCollection, outputs: Mapping[str, Tensor], targets: Mapping[str, Any]
     ) -> None:
-        """Feed the samples that have boxes to the stage's AP metrics.
+        """Feed the samples that have boxes to the AP metrics.
 
         Ground truth is what the grid can see: objects whose centre lies outside it are neither
         targets nor scored (the boxes files list objects up to 100 m away).
         """
-        if targets is None or stage not in self.summary_metrics:
-            return
         samples = targets["samples"].tolist()
         preds = self.as_lists(self.decode(outputs), samples)
         gts = []
         for i in samples:
             keep = targets["mask"][i]
             gts.append({"boxes": targets["boxes"][i][keep], "labels": targets["labels"][i][keep]})
-        self.summary_metrics[stage].update(preds, gts)
+        metrics.update(preds, gts)
+
+    # ------------------------------------------------------------------ deployment
+
+    def _valid(self, decoded: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        keep = decoded["valid"]
+        return {k: decoded[k][keep] for k in ("boxes", "scores", "labels")}
+
+    def write_predictions(
+        self,
+        decoded: Mapping[str, Tensor],
+        points: Mapping[str, Tensor],
+        meta: Mapping[str, Any],
+        root: Path,
+    ) -> list[Path]:
+        """``root/sequences/<seq>/detections/<frame>.txt``: one line per detection above the
+        score threshold, ``class x y z l w h yaw score`` (LiDAR frame of the scan, metres,
+        radians; the ``boxes/`` file layout plus a score)."""
+        from bevmtl.fileio import atomic_write_text
+
+        found = self._valid(decoded)
+        lines = [
+            " ".join(
+                [self.classes[int(c)], *(f"{float(v):.4f}" for v in box), f"{float(score):.4f}"]
+            )
+            for box, c, score in zip(found["boxes"], found["labels"], found["scores"], strict=True)
+        ]
+        path = root / "sequences" / str(meta["sequence"]) / "detections"
+        path = path / f"{int(meta['frame']):06d}.txt"
+        atomic_write_text(path, "".join(f"{line}\n" for line in lines))
+        return [path]
+
+    def draw(self, decoded: Mapping[str, Tensor] | None, sample: Mapping[str, Any]) -> Drawing:
+        """The predicted boxes above the score threshold, outlined on every panel (ground-truth
+        boxes come with the sample where it has them)."""
+        drawing = Drawing()
+        if "boxes" in sample:
+            drawing.boxes["ground truth"] = sample["boxes"].numpy().astype(np.float64)
+        if decoded is not None:
+            drawing.boxes["predicted"] = (
+                self._valid(decoded)["boxes"].cpu().numpy().astype(np.float64)
+            )
+        return drawing
+
+    def export_info(self) -> dict[str, Any]:
+        return {
+            "classes": list(self.classes),
+            "decode": (
+                f"sigmoid heatmap, {self.nms_kernel}x{self.nms_kernel} max-pool peaks, top "
+                f"{self.top_k}, score >= {self.score_threshold}; boxes x y z l w h yaw in metres"
+            ),
+        }

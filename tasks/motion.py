@@ -27,7 +27,8 @@ evaluation and deployment. Nothing here imports Lightning or Hydra.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,8 +36,10 @@ import torch
 from torch import Tensor, nn
 from torchmetrics import Metric, MetricCollection
 
-from bevmtl.data.labels import IGNORE, MOVING, STATIC
+from bevmtl.data.labels import IGNORE, MOVING, RAW_MOVING, RAW_STATIC, STATIC
 from bevmtl.losses import WeightedCrossEntropy
+
+from .base import STAGES, Drawing, StageMetrics, Task
 
 __all__ = [
     "STAGES",
@@ -47,9 +50,6 @@ __all__ = [
     "cell_frequencies",
     "points_from_cells",
 ]
-
-#: Stages that get their own metric collection.
-STAGES: tuple[str, ...] = ("train", "val", "test")
 
 #: Backbone feature maps that replace the head's current-frame encoder.
 BACKBONE_ENCODER_KEYS: tuple[str, ...] = ("enc1", "enc2", "enc3")
@@ -221,48 +221,6 @@ class PointMovingIoU(_MovingConfusion):
             self.confmat += _confusion(labels[valid], pred[valid])
 
 
-class StageMetrics(nn.ModuleDict):
-    """``nn.ModuleDict`` stage -> ``MetricCollection``, indexed by stage name.
-
-    ``nn.Module.train`` is a method, so a plain ``ModuleDict`` refuses the key ``"train"``; the
-    collections are registered as ``<stage>_metrics`` and read back as ``metrics["train"]``.
-    """
-
-    _SUFFIX = "_metrics"
-
-    def __init__(self, collections: Mapping[str, MetricCollection]) -> None:
-        super().__init__()
-        for stage, collection in collections.items():
-            self[stage] = collection
-
-    def __getitem__(self, stage: str) -> MetricCollection:
-        try:
-            return self._modules[stage + self._SUFFIX]  # type: ignore[return-value]
-        except KeyError:
-            raise KeyError(f"no metrics for stage {stage!r}; stages: {list(self)}") from None
-
-    def __setitem__(self, stage: str, module: nn.Module) -> None:
-        self.add_module(stage + self._SUFFIX, module)
-
-    def __delitem__(self, stage: str) -> None:
-        del self._modules[stage + self._SUFFIX]
-
-    def __contains__(self, stage: object) -> bool:
-        return isinstance(stage, str) and stage + self._SUFFIX in self._modules
-
-    def __iter__(self) -> Iterator[str]:
-        return iter([k.removesuffix(self._SUFFIX) for k in self._modules])
-
-    def keys(self) -> list[str]:  # type: ignore[override]
-        return list(self)
-
-    def items(self) -> list[tuple[str, MetricCollection]]:  # type: ignore[override]
-        return [(stage, self[stage]) for stage in self]
-
-    def values(self) -> list[MetricCollection]:  # type: ignore[override]
-        return [self[stage] for stage in self]
-
-
 def _metric_collection() -> MetricCollection:
     # compute_groups=False: bev_iou and bev_iou_skip_empty have identical states until a frame
     # without moving cells arrives; torchmetrics would otherwise merge them after the first update.
@@ -277,38 +235,41 @@ def _metric_collection() -> MetricCollection:
     )
 
 
-class MotionSegTask(nn.Module):
+class MotionSegTask(Task):
     """Motion segmentation task: owns the head, its weighted loss terms and its metrics.
 
     Args:
         head: module ``head(frames (B, T, C, H, W)[, current_features=...]) -> {"logits":
-            (B, 2, H, W)}`` (``bevmtl.heads.MotionSegHead``).
+            (B, 2, H, W)}`` (``bevmtl.heads.MotionSegHead``), or a factory of one (a Hydra
+            ``_partial_``) that ``bind`` calls with the backbone's widths.
         losses: name -> loss module ``loss(logits, target) -> scalar``; reported as
             ``loss_<name>``. Default ``{"ce": WeightedCrossEntropy()}``.
         loss_weights: name -> weight of that term (default 1 for each); names must be in
             ``losses``.
         use_backbone_encoder: pass the backbone's ``enc1..enc3`` to the head as the current
-            frame's encoder features.
+            frame's encoder features; ``"auto"``: when the model has a backbone with them.
         metrics_on_train: whether the training loop should update the ``train`` metrics.
 
-    Attributes:
-        metrics: ``StageMetrics`` stage (``train``/``val``/``test``) -> ``MetricCollection`` named
-            ``bev_iou``, ``bev_iou_skip_empty``, ``point_iou``, ``point_iou_in_grid`` (no prefix:
-            the training loop logs each as ``<stage>/<task>/<name>``).
+    Metrics (``metric_set``): ``bev_iou``, ``bev_iou_skip_empty``, ``point_iou``,
+    ``point_iou_in_grid`` (logged as ``<stage>/<task>/<name>``).
     """
-
-    name = "motion"
 
     def __init__(
         self,
         head: nn.Module,
         losses: Mapping[str, nn.Module] | None = None,
         loss_weights: Mapping[str, float] | None = None,
-        use_backbone_encoder: bool = False,
+        use_backbone_encoder: bool | str = "auto",
         metrics_on_train: bool = True,
     ) -> None:
-        super().__init__()
-        self.head = head
+        super().__init__(metrics_on_train)
+        if use_backbone_encoder not in (True, False, "auto"):
+            raise ValueError(
+                f"use_backbone_encoder must be true, false or auto, got {use_backbone_encoder!r}"
+            )
+        self._head: nn.Module | Callable[..., nn.Module] = head
+        if isinstance(head, nn.Module):
+            self.head = head
         self.losses = nn.ModuleDict(
             dict(losses) if losses is not None else {"ce": WeightedCrossEntropy()}
         )
@@ -319,9 +280,37 @@ class MotionSegTask(nn.Module):
         if unknown:
             raise ValueError(f"loss_weights {unknown} name no loss; losses: {list(self.losses)}")
         self.loss_weights: dict[str, float] = {k: float(weights.get(k, 1.0)) for k in self.losses}
-        self.use_backbone_encoder = use_backbone_encoder
-        self.metrics_on_train = metrics_on_train
-        self.metrics = StageMetrics({stage: _metric_collection() for stage in STAGES})
+        self._wants_backbone = use_backbone_encoder
+        # resolved by bind(); a whole head built with current_channels expects the backbone's
+        self.use_backbone_encoder = use_backbone_encoder is True or (
+            use_backbone_encoder == "auto" and getattr(head, "current_channels", None) is not None
+        )
+
+    def bind(self, backbone_channels: Mapping[str, int] | None) -> None:
+        """Build the head from its factory. With a backbone (and ``use_backbone_encoder`` true
+        or auto) its ``enc1..enc3`` are the current frame's encoder: the head gets their widths
+        as ``current_channels``, and as ``encoder_widths`` too where the config leaves those
+        null (the past frames' encoders then match the backbone, no adapters)."""
+        if isinstance(self._head, nn.Module):
+            return  # a whole head: its current_channels decided (see __init__)
+        use = self._wants_backbone is True or (
+            self._wants_backbone == "auto"
+            and backbone_channels is not None
+            and all(k in backbone_channels for k in BACKBONE_ENCODER_KEYS)
+        )
+        derived: dict[str, Any] = {}
+        if use:
+            if backbone_channels is None or any(
+                k not in backbone_channels for k in BACKBONE_ENCODER_KEYS
+            ):
+                raise ValueError(
+                    f"use_backbone_encoder=true needs a backbone with {list(BACKBONE_ENCODER_KEYS)}"
+                )
+            widths = [int(backbone_channels[k]) for k in BACKBONE_ENCODER_KEYS]
+            derived = {"current_channels": widths, "encoder_widths": widths}
+        self.head = self.make_head(self._head, **derived)
+        self._head = self.head
+        self.use_backbone_encoder = use
 
     def build_targets(self, batch: Mapping[str, Any]) -> dict[str, Any] | None:
         """Targets of a batch, or ``None`` when it carries no motion labels.
@@ -371,14 +360,14 @@ class MotionSegTask(nn.Module):
             for name, fn in self.losses.items()
         }
 
+    def metric_set(self) -> MetricCollection:
+        return _metric_collection()
+
     @torch.no_grad()
-    def update_metrics(
-        self, stage: str, outputs: Mapping[str, Tensor], targets: Mapping[str, Any] | None
+    def update(
+        self, metrics: MetricCollection, outputs: Mapping[str, Tensor], targets: Mapping[str, Any]
     ) -> None:
-        """Accumulate the stage's metrics (a no-op without targets; point metrics need points)."""
-        if targets is None:
-            return
-        metrics = self.metrics[stage]
+        """Accumulate BEV-cell metrics, and point metrics where the targets carry points."""
         moving = self.decode(outputs)["moving"]
         target = targets["motion"]
         metrics["bev_iou"].update(moving, target)
@@ -406,3 +395,65 @@ class MotionSegTask(nn.Module):
             setter = getattr(fn, "set_class_frequencies", None)
             if callable(setter):
                 setter(freqs)
+
+    def prepare_fit(self, datamodule: Any) -> None:
+        """The loss weights from the training split's BEV class frequencies (after the frame
+        filter), ``datamodule.class_frequencies()``."""
+        self.set_class_frequencies(datamodule.class_frequencies())
+
+    # ------------------------------------------------------------------ deployment
+
+    def point_outputs(self, decoded: Mapping[str, Tensor], cells: Tensor) -> dict[str, Tensor]:
+        """``{"moving": (N,) bool}``: each point's cell decision (static outside the grid)."""
+        return {"moving": points_from_cells(decoded["moving"], cells)}
+
+    def write_predictions(
+        self,
+        decoded: Mapping[str, Tensor],
+        points: Mapping[str, Tensor],
+        meta: Mapping[str, Any],
+        root: Path,
+    ) -> list[Path]:
+        """``root/sequences/<seq>/predictions/<frame>.label``: 9 static / 251 moving per point,
+        the layout and values semantic-kitti-api's ``evaluate_mos.py`` reads."""
+        from bevmtl.data.semantickitti import write_predictions
+
+        path = root / "sequences" / str(meta["sequence"]) / "predictions"
+        path = path / f"{int(meta['frame']):06d}.label"
+        write_predictions(path, points["moving"].cpu().numpy())
+        return [path]
+
+    def draw(self, decoded: Mapping[str, Tensor] | None, sample: Mapping[str, Any]) -> Drawing:
+        """Ground-truth mask, predicted mask (drawn only where frame t has points) and the error
+        overlay (true positives green, false positives red, false negatives blue)."""
+        from bevmtl.viz import error_rgb, mask_rgb
+
+        drawing = Drawing()
+        truth = sample["motion"].numpy().astype(np.uint8) if "motion" in sample else None
+        if truth is not None:
+            drawing.panels.append(("ground truth", mask_rgb(truth)))
+        if decoded is not None:
+            pred = decoded["moving"].cpu().numpy()
+            shown = pred.astype(np.uint8)
+            if truth is not None:
+                shown[truth == IGNORE] = IGNORE  # nothing to predict where the scan has no point
+            drawing.panels.append(("prediction", mask_rgb(shown)))
+            if truth is not None:
+                drawing.panels.append(("errors: TP green, FP red, FN blue", error_rgb(pred, truth)))
+        return drawing
+
+    def report_masks(
+        self, decoded: Mapping[str, Tensor], batch: Mapping[str, Any], b: int
+    ) -> tuple[Tensor, Tensor] | None:
+        """The moving mask and cell labels of sample ``b``, where it has motion labels."""
+        labels, has = batch.get("motion"), batch.get("has_motion")
+        if labels is None or (has is not None and not bool(has[b])):
+            return None
+        return decoded["moving"], labels[b]
+
+    def export_info(self) -> dict[str, Any]:
+        return {
+            "classes": ["static", "moving"],
+            "decode": "argmax over logits (static, moving) per cell; points take their cell's",
+            "point_labels": {"static": RAW_STATIC, "moving": RAW_MOVING},
+        }

@@ -1,10 +1,14 @@
-"""Shared fixtures: the real KITTI files in ../shared/data, and tiny synthetic sequences."""
+"""Shared fixtures: the real KITTI files in ../shared/data, tiny synthetic sequences, composed
+configs of the tiny training, a trained tiny checkpoint, the config-group cases, CLI helpers."""
 
 from __future__ import annotations
 
+import os
+import re
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import numpy.typing as npt
@@ -18,6 +22,11 @@ from bevmtl.data.semantickitti import (
     write_poses,
     write_scan,
 )
+
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
+
+    from bevmtl.data.datamodule import BEVDataModule
 
 #: ``../shared/data`` beside the repository (absent in a user's clone).
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -152,3 +161,328 @@ def one_torch_thread() -> Iterator[None]:
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+#: Hydra data overrides matching ``tiny_lightning_ckpt``'s grid (64 x 64 cells at 0.2 m).
+TINY_CLI_GRID = [
+    "data.grid.x_range=[0.0,12.8]",
+    "data.grid.y_range=[-6.4,6.4]",
+    "data.grid.resolution=0.2",
+]
+#: Hydra overrides of the smallest ``bevmtl-train`` run (add ``data.root=...``).
+TINY_CLI_TRAIN = [
+    "data.splits={train:['00'],val:['01'],test:['01']}",
+    *TINY_CLI_GRID,
+    "data.min_moving_points=0",
+    "data.batch_size=2",
+    "tasks.motion.head.encoder_widths=[8,8,16]",
+    "tasks.motion.head.joint_widths=[16,16,16,16]",
+    "trainer.max_epochs=1",
+    "trainer.limit_train_batches=1",
+    "trainer.limit_val_batches=1",
+    "test_after_fit=false",
+    "logger=none",
+]
+
+
+@pytest.fixture(scope="session")
+def tiny_lightning_ckpt(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``last.ckpt`` of a real ``bevmtl-train`` run (a subprocess, 1 epoch of 1 batch) on
+    ``tiny_root``: a full Lightning checkpoint (optimizer and loop states), so it also resumes."""
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("lightning_ckpt")
+    env = cli_env()
+    argv = [sys.executable, "-m", "bevmtl.cli.train", f"data.root={tiny_root}", *TINY_CLI_TRAIN]
+    proc = subprocess.run(
+        [*argv, "hydra.run.dir=run"], cwd=out, env=env, capture_output=True, text=True, timeout=300
+    )
+    ckpt = out / "run" / "checkpoints" / "last.ckpt"
+    assert proc.returncode == 0 and ckpt.is_file(), proc.stderr[-3000:]
+    return ckpt
+
+
+@pytest.fixture
+def occupancy_segmenter() -> Callable[..., object]:
+    """Factory ``occupancy_segmenter(encoder=None, num_frames=3)``: a ``StreamingSegmenter``
+    whose stand-in network calls a cell moving exactly where frame t has a point (its
+    ``log_density`` channel > 0), so every finite in-grid point of a scan is predicted moving
+    and every other point static: a hand-checkable rule for the data-path tests."""
+    from bevmtl.data.bev import BEVEncoder
+    from bevmtl.export.graph import GraphIO, TensorSpec
+    from bevmtl.infer import StreamingSegmenter
+
+    class OccupancyBackend:
+        name = "occupancy"
+        precision = "fp32"
+
+        def __init__(self, encoder: BEVEncoder, num_frames: int) -> None:
+            c, (h, w) = encoder.num_channels, encoder.grid.shape
+            inputs = tuple(TensorSpec(f"bev_t{k}", (1, c, h, w)) for k in range(num_frames))
+            logits = TensorSpec("motion_logits", (1, 2, h, w), task="motion", key="logits")
+            self.io = GraphIO(inputs, (logits,))
+            self.density = list(encoder.channels).index("log_density")
+
+        def run(self, frames: npt.NDArray[np.float32]) -> dict[str, npt.NDArray[np.float32]]:
+            occupied = frames[0, self.density] > 0
+            out = np.zeros((1, 2, *occupied.shape), dtype=np.float32)
+            out[0, 1] = np.where(occupied, 1.0, -1.0)
+            return {"motion_logits": out}
+
+    def make(encoder: BEVEncoder | None = None, num_frames: int = 3) -> StreamingSegmenter:
+        import torch
+
+        from bevmtl.models.multitask import MultiTaskModel
+        from bevmtl.tasks import MotionSegTask
+
+        enc = encoder or BEVEncoder()
+        model = MultiTaskModel({"motion": MotionSegTask(torch.nn.Identity())})  # decode only
+        return StreamingSegmenter(OccupancyBackend(enc, num_frames), enc, num_frames, model)
+
+    return make
+
+
+# ----------------------------------------------------------------------------- composed configs
+#
+# Helpers the test modules share live here, as fixtures (a test module imports no other test
+# module). The constant-like ones the CLI tables build their argument lists from at import time
+# (TINY_CLI_*, cli_env, merge_overrides, cli_data_args, temp_leftovers) are plain functions.
+
+#: Hydra overrides of the tiny in-process training (``tiny_overrides``; add ``data.root=...``).
+#: The first six are the data ones: splits 00 / 01 / 01, the 64 x 64 grid, no frame filter,
+#: batch 2.
+TINY_TRAIN = (
+    "data.splits={train:['00'],val:['01'],test:['01']}",
+    *TINY_CLI_GRID,
+    "data.min_moving_points=0",
+    "data.batch_size=2",
+    "tasks.motion.head.encoder_widths=[8,8,16]",
+    "tasks.motion.head.joint_widths=[16,16,16,16]",
+    "trainer.max_epochs=1",
+    "trainer.limit_train_batches=2",
+    "trainer.limit_val_batches=2",
+    "trainer.limit_test_batches=2",
+    "logger=none",
+)
+
+ComposeConfig = Callable[[str, Sequence[str], Path], "DictConfig"]
+
+
+def _compose_config(name: str, overrides: Sequence[str], out: Path) -> DictConfig:
+    """``conf/<name>.yaml`` composed with ``overrides`` (Hydra's node included and set, as
+    ``@hydra.main`` would), writing to ``out`` (``paths.output_dir``)."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import open_dict
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
+        cfg = compose(name, overrides=list(overrides), return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    with open_dict(cfg):
+        cfg.paths.output_dir = str(out)
+    return cfg
+
+
+def _tiny_train_cfg(root: Path, out: Path, *extra: str) -> DictConfig:
+    return _compose_config("train", [f"data.root={root}", *TINY_TRAIN, *extra], out)
+
+
+def _tiny_datamodule(root: Path) -> BEVDataModule:
+    from bevmtl.data.datamodule import BEVDataModule
+    from bevmtl.geometry import BEVGrid
+
+    return BEVDataModule(
+        str(root),
+        splits={"train": ["00"], "val": ["01"]},
+        test_split="val",
+        grid=BEVGrid(x_range=(0, 12.8), y_range=(-6.4, 6.4), resolution=0.2),
+        min_moving_points=0,
+    )
+
+
+def _export_cfg(root: Path, ckpt: Path, out: Path, *extra: str) -> DictConfig:
+    return _compose_config(
+        "export",
+        [
+            f"data.root={root}",
+            *TINY_TRAIN[:6],
+            f"ckpt_path={ckpt}",
+            "options.calibration_windows=6",
+            "options.parity_windows=3",
+            "options.latency_repeat=2",
+            "options.threads=1",
+            *extra,
+        ],
+        out,
+    )
+
+
+@pytest.fixture
+def tiny_overrides() -> list[str]:
+    """``TINY_TRAIN`` as a fresh list: the tiny training's overrides (add ``data.root=...``)."""
+    return list(TINY_TRAIN)
+
+
+@pytest.fixture(scope="session")
+def compose_cfg() -> ComposeConfig:
+    """``compose_cfg(name, overrides, out)``: ``conf/<name>.yaml`` composed as the CLIs do,
+    Hydra's node set, ``paths.output_dir=out``."""
+    return _compose_config
+
+
+@pytest.fixture(scope="session")
+def train_cfg() -> Callable[..., DictConfig]:
+    """``train_cfg(root, out, *extra)``: ``conf/train.yaml`` with ``data.root=root``, the
+    ``TINY_TRAIN`` overrides and ``extra``."""
+    return _tiny_train_cfg
+
+
+@pytest.fixture(scope="session")
+def tiny_datamodule() -> Callable[[Path], BEVDataModule]:
+    """``tiny_datamodule(root)``: a ``BEVDataModule`` of ``root`` with the tiny grid (64 x 64 at
+    0.2 m), train 00 / val and test 01, no frame filter (not set up)."""
+    return _tiny_datamodule
+
+
+@pytest.fixture(scope="session")
+def export_cfg() -> Callable[..., DictConfig]:
+    """``export_cfg(root, ckpt, out, *extra)``: ``conf/export.yaml`` for the tiny data and grid
+    with fast settings (6 calibration and 3 parity windows, 2 latency calls, 1 thread)."""
+    return _export_cfg
+
+
+@pytest.fixture(scope="session")
+def tiny_ckpt(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A bevmtl checkpoint (``state_dict`` and ``hyper_parameters``, no Lightning loop states)
+    of the ``TINY_TRAIN`` model fitted in process on every window of ``tiny_root`` (80 steps),
+    made once per session."""
+    import torch
+
+    from bevmtl.cli.train import build_system
+    from bevmtl.data.datamodule import collate_windows
+
+    base = tmp_path_factory.mktemp("trained")
+    torch.manual_seed(0)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors: a second thread only waits on a busy machine
+    try:
+        dm, module = build_system(_tiny_train_cfg(tiny_root, base / "run"))
+        dm.setup("fit")
+        samples = [dm.datasets[s][i] for s in ("train", "val") for i in range(len(dm.datasets[s]))]
+        task = module.model.tasks["motion"]
+        task.set_class_frequencies(dm.class_frequencies())
+        opt = torch.optim.AdamW(module.model.parameters(), lr=5e-3)
+        gen = torch.Generator().manual_seed(0)
+        module.model.train()
+        for _ in range(80):
+            pick = torch.randperm(len(samples), generator=gen)[:4].tolist()
+            batch = collate_windows([samples[i] for i in pick])
+            loss = sum(task.loss(module.model(batch)["motion"], task.build_targets(batch)).values())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    finally:
+        torch.set_num_threads(threads)
+    path = base / "tiny.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
+    return path
+
+
+# ----------------------------------------------------------------------------- config groups
+
+
+def _conf_dir() -> Path:
+    import bevmtl.conf
+
+    return Path(bevmtl.conf.__file__).parent
+
+
+#: The package's config folder (``bevmtl.conf``, i.e. ``conf/``).
+CONF = _conf_dir()
+
+
+def _group_cases() -> list[tuple[str, tuple[str, ...]]]:
+    """(primary config, overrides) selecting each option of each config group once, and each
+    primary config with its defaults."""
+    cases: list[tuple[str, tuple[str, ...]]] = [("train", ()), ("eval", ("ckpt_path=x",))]
+    cases += [("viz", ()), ("export", ("ckpt_path=x",))]
+    for group in sorted(p.name for p in CONF.iterdir() if p.is_dir() and p.name != "hydra"):
+        for name in sorted(p.stem for p in (CONF / group).glob("*.yaml")):
+            if group == "export":
+                cases.append(("export", ("ckpt_path=x", f"export={name}")))
+                cases.append(
+                    ("train", ("callbacks=export", f"export@callbacks.export.target={name}"))
+                )
+            elif group == "export_options":  # selected inside export.yaml and callbacks/export
+                cases.append(("export", ("ckpt_path=x", f"export_options@options={name}")))
+                option = f"export_options@callbacks.export.options={name}"
+                cases.append(("train", ("callbacks=export", option)))
+            elif group == "loss":
+                cases.append(("train", (f"loss@tasks.motion.losses={name}",)))
+            elif group == "task":
+                cases.append(("train", (f"task=[{name}]", "backbone=bevdetnet")))
+            elif group != "paths":
+                cases.append(("train", (f"{group}={name}",)))
+    for name in sorted(p.stem for p in (CONF / "hydra" / "launcher").glob("*.yaml")):
+        # the SLURM launcher reads trainer.num_nodes and trainer.devices (trainer=ddp)
+        cases.append(("train", (f"hydra/launcher={name}", "trainer=ddp")))
+    return cases
+
+
+GROUP_CASES = _group_cases()
+
+
+@pytest.fixture(scope="session")
+def group_cases() -> list[tuple[str, tuple[str, ...]]]:
+    """Every ``(primary, overrides)`` of ``group_case``."""
+    return list(GROUP_CASES)
+
+
+@pytest.fixture(params=GROUP_CASES, ids=[" ".join([p, *o]) for p, o in GROUP_CASES])
+def group_case(request: pytest.FixtureRequest) -> tuple[str, tuple[str, ...]]:
+    """One ``(primary config, overrides)`` per option of each config group (a test taking it
+    runs once per option: ``tests/test_config_types.py`` type-checks each,
+    ``tests/test_configs.py`` builds each)."""
+    primary, overrides = request.param
+    if any(o.startswith("hparams_search=") for o in overrides):
+        pytest.importorskip("hydra_plugins.hydra_optuna_sweeper")
+    if any(o.startswith("hydra/launcher=") for o in overrides):
+        pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    return primary, overrides
+
+
+# ----------------------------------------------------------------------------- CLI subprocesses
+
+
+def cli_env(**extra: str) -> dict[str, str]:
+    """The environment of a CLI subprocess: no Hydra full errors, no bevmtl tracebacks."""
+    env = {k: v for k, v in os.environ.items() if k not in ("HYDRA_FULL_ERROR", "BEVMTL_TRACEBACK")}
+    env.update(extra)
+    return env
+
+
+def merge_overrides(base: Sequence[str], *extra: str) -> list[str]:
+    """Hydra overrides ``base`` with ``extra`` appended; an ``extra`` key replaces the base one."""
+    keys = {e.split("=", 1)[0] for e in extra}
+    return [b for b in base if b.split("=", 1)[0] not in keys] + list(extra)
+
+
+def cli_data_args(root: Path, *extra: str) -> list[str]:
+    """Hydra data overrides of a CLI run: ``root`` as real data (never the synthetic
+    generator), ``tiny_lightning_ckpt``'s grid, no workers."""
+    base = [
+        "data=semantickitti",
+        f"data.root={root}",
+        "data.num_workers=0",
+        "data.pin_memory=false",
+        *TINY_CLI_TRAIN[:6],  # splits 00 / 01 / 01, grid, no frame filter, batch 2
+    ]
+    return merge_overrides(base, *extra)
+
+
+def temp_leftovers(root: Path) -> list[Path]:
+    """Temporary files or folders of ``bevmtl.fileio`` (``.<name>.*.tmp*``, ``.<name>.old-*``)."""
+    return sorted(p for p in root.rglob(".*") if re.match(r"^\..+\.(.*\.tmp.*|old-\d+)$", p.name))

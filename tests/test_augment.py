@@ -482,22 +482,31 @@ def test_viz_renders_before_and_after(quiet_root: Path, tmp_path: Path) -> None:
         render(cfg)
 
 
-def test_worker_streams_are_reproducible_and_distinct(quiet_root: Path) -> None:
+def test_draws_depend_on_seed_epoch_and_position_only(quiet_root: Path) -> None:
+    """A sample's augmentation is a function of (seed, epoch, position): the same with 0 or 2
+    workers and any global torch seed, different across positions and epochs."""
     import torch
     from torch.utils.data import DataLoader
 
     from bevmtl.data.datamodule import collate_windows
+    from bevmtl.data.sampling import EpochSampler
 
-    def batches() -> list[np.ndarray]:
+    def batches(workers: int, torch_seed: int, epoch: int) -> list[np.ndarray]:
         dm = _quiet_datamodule(quiet_root, Compose([RandomRotation(30.0)], seed=3))
         dm.setup("fit")
         ds = dm.datasets["train"]
-        ds.items = [ds.items[0]] * 4  # one window, drawn four times by two workers
-        torch.manual_seed(0)
-        loader = DataLoader(ds, batch_size=1, num_workers=2, collate_fn=collate_windows)
+        ds.items = [ds.items[0]] * 4  # one window at four positions
+        torch.manual_seed(torch_seed)
+        sampler = EpochSampler(len(ds), seed=7, shuffle=False)
+        sampler.set_epoch(epoch)
+        loader = DataLoader(
+            ds, batch_size=1, sampler=sampler, num_workers=workers, collate_fn=collate_windows
+        )
         return [b["bev"][0].numpy() for b in loader]
 
-    a, b = batches(), batches()
-    for x, y in zip(a, b, strict=True):
+    a = batches(2, 0, epoch=0)
+    for x, y in zip(a, batches(0, 123, epoch=0), strict=True):
         np.testing.assert_array_equal(x, y)
-    assert not np.array_equal(a[0], a[1])  # worker 0 and worker 1 draw differently
+    assert not np.array_equal(a[0], a[1])  # two positions of one window draw differently
+    later = batches(2, 0, epoch=1)
+    assert not any(np.array_equal(x, y) for x, y in zip(a, later, strict=True))

@@ -5,7 +5,9 @@ from __future__ import annotations
 import math
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -188,8 +190,8 @@ def test_metrics_from_perfect_outputs_are_one() -> None:
     targets = task.build_targets(batch)
     assert targets is not None
     task.update_metrics("val", _perfect_outputs(task, targets), targets)
-    center = task.summary_metrics["val"]["center_ap"].compute()
-    iou = task.summary_metrics["val"]["iou_ap"].compute()
+    center = task.metrics["val"]["center_ap"].compute()
+    iou = task.metrics["val"]["iou_ap"].compute()
     assert float(center["ap_car_0.5m"]) == pytest.approx(1.0)
     assert float(iou["ap_car_iou0.7"]) == pytest.approx(1.0)
 
@@ -228,14 +230,14 @@ print("ok")
 # ----------------------------------------------------------------------------- training
 
 
-def test_bevdetnet_train_then_eval(tiny_root: Path, tmp_path: Path) -> None:
-    from test_training import TINY, _compose
-
+def test_bevdetnet_train_then_eval(
+    tiny_root: Path, tmp_path: Path, compose_cfg: Any, tiny_overrides: list[str]
+) -> None:
     from bevmtl.cli.eval import evaluate
     from bevmtl.cli.train import train
 
-    tiny = [o for o in TINY if not o.startswith("tasks.motion")]
-    cfg = _compose(
+    tiny = [o for o in tiny_overrides if not o.startswith("tasks.motion")]
+    cfg = compose_cfg(
         "train",
         [
             "experiment=bevdetnet",
@@ -252,7 +254,7 @@ def test_bevdetnet_train_then_eval(tiny_root: Path, tmp_path: Path) -> None:
     assert np.isfinite(metrics["train/detection/loss_heatmap"])
     assert "val/detection/ap_car_2.0m" in metrics
     # bevmtl-eval takes the detection classes from the checkpoint (its config has no tasks)
-    ev = _compose(
+    ev = compose_cfg(
         "eval",
         [f"data.root={tiny_root}", *tiny[:6], f"ckpt_path={metrics['best_model_path']}"],
         tmp_path / "eval",
@@ -270,7 +272,7 @@ def test_objects_outside_the_grid_are_not_scored() -> None:
     targets = task.build_targets(batch)
     assert targets is not None
     task.update_metrics("val", _perfect_outputs(task, targets), targets)
-    assert float(task.summary_metrics["val"]["center_ap"].compute()["ap_car_2.0m"]) == 1.0
+    assert float(task.metrics["val"]["center_ap"].compute()["ap_car_2.0m"]) == 1.0
 
 
 # ----------------------------------------------------------------------------- multi-task
@@ -323,11 +325,14 @@ def kitti_root(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Pat
     return out
 
 
-def _mixed_cfg(tiny_root: Path, kitti_root: Path, out: Path, *extra: str):
-    from test_training import TINY, _compose
-
-    tiny = [o.replace("data.splits", "data.sources.synthetic.splits") for o in TINY]
-    return _compose(
+@pytest.fixture
+def mixed_cfg(
+    tiny_root: Path, kitti_root: Path, compose_cfg: Any, tiny_overrides: list[str]
+) -> Callable[..., Any]:
+    """``mixed_cfg(out, *extra)``: experiment=multitask on data=mixed (the tiny synthetic data
+    and the KITTI object layout written from it), tiny sizes."""
+    tiny = [o.replace("data.splits", "data.sources.synthetic.splits") for o in tiny_overrides]
+    return lambda out, *extra: compose_cfg(
         "train",
         [
             "experiment=multitask",
@@ -345,11 +350,13 @@ def _mixed_cfg(tiny_root: Path, kitti_root: Path, out: Path, *extra: str):
     )
 
 
-def test_kitti_object_windows_have_boxes_and_no_motion(tiny_root: Path, kitti_root: Path) -> None:
+def test_kitti_object_windows_have_boxes_and_no_motion(
+    tiny_root: Path, kitti_root: Path, mixed_cfg: Callable[..., Any]
+) -> None:
     from bevmtl.config import build
     from bevmtl.data.boxes import read_boxes
 
-    cfg = _mixed_cfg(tiny_root, kitti_root, kitti_root / "out")
+    cfg = mixed_cfg(kitti_root / "out")
     data = build(cfg.data)
     data.setup("fit")
     kitti = data.sources["kitti_object"]
@@ -373,11 +380,13 @@ def test_kitti_object_windows_have_boxes_and_no_motion(tiny_root: Path, kitti_ro
         assert abs(math.remainder(float(box[6] - truth.boxes[k, 6]), 2 * math.pi)) < 1e-3
 
 
-def test_mixed_batch_scores_each_task_on_its_own_labels(tiny_root: Path, kitti_root: Path) -> None:
+def test_mixed_batch_scores_each_task_on_its_own_labels(
+    kitti_root: Path, mixed_cfg: Callable[..., Any]
+) -> None:
     from bevmtl.cli.train import build_system
     from bevmtl.data.datamodule import collate_windows
 
-    cfg = _mixed_cfg(tiny_root, kitti_root, kitti_root / "out2")
+    cfg = mixed_cfg(kitti_root / "out2")
     data, module = build_system(cfg)
     data.setup("fit")
     synth = data.sources["synthetic"].datasets["val"][0]
@@ -399,32 +408,33 @@ def test_mixed_batch_scores_each_task_on_its_own_labels(tiny_root: Path, kitti_r
     assert targets is not None and targets["samples"].tolist() == [0, 1]
 
 
-def test_multitask_fast_dev_run_on_mixed_data(tiny_root: Path, kitti_root: Path) -> None:
+def test_multitask_fast_dev_run_on_mixed_data(
+    kitti_root: Path, mixed_cfg: Callable[..., Any]
+) -> None:
     from bevmtl.cli.train import train
 
-    cfg = _mixed_cfg(
-        tiny_root, kitti_root, kitti_root / "run", "trainer.fast_dev_run=true", "data.batch_size=4"
-    )
+    cfg = mixed_cfg(kitti_root / "run", "trainer.fast_dev_run=true", "data.batch_size=4")
     metrics = train(cfg)
     assert np.isfinite(metrics["train/loss"])
     assert np.isfinite(metrics["train/detection/loss_heatmap"])
     assert "val/detection/ap_car_2.0m" in metrics
 
 
-def test_multitask_model_exports_every_task(tiny_root: Path, tmp_path: Path) -> None:
+def test_multitask_model_exports_every_task(
+    tiny_root: Path, tmp_path: Path, compose_cfg: Any, tiny_overrides: list[str]
+) -> None:
     """The export hook covers detection too: one graph, every task's raw maps as outputs."""
     import onnx
-    from test_training import TINY, _compose
 
     from bevmtl.config import build
     from bevmtl.export.pipeline import ExportOptions, export_model
 
-    cfg = _compose(
+    cfg = compose_cfg(
         "train",
         [
             "experiment=multitask",
             f"data.root={tiny_root}",
-            *TINY,
+            *tiny_overrides,
             "backbone.widths=[8,8,16,16,16]",
             "tasks.detection.head.hidden_channels=8",
         ],

@@ -3,8 +3,8 @@ callback, TensorRT where it exists, and the errors bad input gets.
 
 One tiny LiMoSeg model is fitted once per session on the tiny synthetic dataset (training and
 validation windows, so that its validation IoU is far from 0 and 1 and the INT8 comparison
-means something), saved as a bevmtl checkpoint, and exported once per module through
-``bevmtl-export``'s Hydra config.
+means something), saved as a bevmtl checkpoint (conftest's ``tiny_ckpt``), and exported once
+per module through ``bevmtl-export``'s Hydra config.
 """
 
 from __future__ import annotations
@@ -21,79 +21,16 @@ import onnx
 import pytest
 import torch
 from onnx import numpy_helper
-from test_training import TINY, _compose, _tiny_datamodule, _train_cfg
 
 from bevmtl.export.manifest import read_manifest, sha256_file
-
-_TRAINED: dict[str, Path] = {}
-
-
-def trained_checkpoint(root: Path, base: Path, steps: int = 80) -> Path:
-    """A bevmtl checkpoint of the ``TINY`` model fitted on every window of ``root`` (cached)."""
-    if str(root) in _TRAINED:
-        return _TRAINED[str(root)]
-    torch.manual_seed(0)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # tiny tensors: a second thread only waits on a busy machine
-    try:
-        return _fit(root, base, steps)
-    finally:
-        torch.set_num_threads(threads)
-
-
-def _fit(root: Path, base: Path, steps: int) -> Path:
-    from bevmtl.cli.train import build_system
-    from bevmtl.data.datamodule import collate_windows
-
-    dm, module = build_system(_train_cfg(root, base / "run"))
-    dm.setup("fit")
-    samples = [dm.datasets[s][i] for s in ("train", "val") for i in range(len(dm.datasets[s]))]
-    task = module.model.tasks["motion"]
-    task.set_class_frequencies(dm.class_frequencies())
-    opt = torch.optim.AdamW(module.model.parameters(), lr=5e-3)
-    gen = torch.Generator().manual_seed(0)
-    module.model.train()
-    for _ in range(steps):
-        pick = torch.randperm(len(samples), generator=gen)[:4].tolist()
-        batch = collate_windows([samples[i] for i in pick])
-        loss = sum(task.loss(module.model(batch)["motion"], task.build_targets(batch)).values())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    path = base / "tiny.ckpt"
-    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, path)
-    _TRAINED[str(root)] = path
-    return path
-
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-@pytest.fixture(scope="session")
-def tiny_ckpt(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return trained_checkpoint(tiny_root, tmp_path_factory.mktemp("trained"))
-
-
-def export_cfg(root: Path, ckpt: Path, out: Path, *extra: str) -> Any:
-    """``conf/export.yaml`` composed for the tiny data, fast settings."""
-    return _compose(
-        "export",
-        [
-            f"data.root={root}",
-            *TINY[:6],
-            f"ckpt_path={ckpt}",
-            "options.calibration_windows=6",
-            "options.parity_windows=3",
-            "options.latency_repeat=2",
-            "options.threads=1",
-            *extra,
-        ],
-        out,
-    )
-
-
 @pytest.fixture(scope="module")
-def exported(tiny_root: Path, tiny_ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Any:
+def exported(
+    tiny_root: Path, tiny_ckpt: Path, export_cfg: Any, tmp_path_factory: pytest.TempPathFactory
+) -> Any:
     """``bevmtl-export`` of the tiny model for the Orin target with every precision."""
     from bevmtl.cli.export import run_export
 
@@ -108,12 +45,14 @@ def exported(tiny_root: Path, tiny_ckpt: Path, tmp_path_factory: pytest.TempPath
     return run_export(cfg)
 
 
-def _val_windows(root: Path) -> list[dict[str, Any]]:
-    ds = _tiny_datamodule(root).dataset("val")
+def _val_windows(datamodule: Any) -> list[dict[str, Any]]:
+    ds = datamodule.dataset("val")
     return [ds[i] for i in range(len(ds))]
 
 
-def test_fp32_onnx_matches_pytorch_on_onnxruntime(exported: Any, tiny_root: Path) -> None:
+def test_fp32_onnx_matches_pytorch_on_onnxruntime(
+    exported: Any, tiny_root: Path, tiny_datamodule: Any
+) -> None:
     from bevmtl.checkpoint import load_model
     from bevmtl.export import OrtBackend
 
@@ -138,7 +77,7 @@ def test_fp32_onnx_matches_pytorch_on_onnxruntime(exported: Any, tiny_root: Path
     torch_model, _ = load_model(exported.manifest["checkpoint"])
     ort = OrtBackend(path)
     worst = 0.0
-    for sample in _val_windows(tiny_root):
+    for sample in _val_windows(tiny_datamodule(tiny_root)):
         with torch.no_grad():
             ref = torch_model({"bev": sample["bev"][None]})["motion"]["logits"].numpy()
         got = ort.run(sample["bev"])["motion_logits"]
@@ -146,17 +85,18 @@ def test_fp32_onnx_matches_pytorch_on_onnxruntime(exported: Any, tiny_root: Path
         assert (got.argmax(1) == ref.argmax(1)).all()
     assert worst <= 1e-4
     report = exported.manifest["reports"]["parity"]["onnxruntime_fp32"]
-    assert report["max_abs_diff"] <= 1e-4 and report["mask_agreement"] == 1.0
+    assert report["max_abs_diff"] <= 1e-4 and report["agreement_motion"] == 1.0
+    assert report["worst_output"] == "motion_logits" and report["windows"] == 3
 
 
 def test_int8_qdq_is_symmetric_and_close_to_fp32(exported: Any) -> None:
     rows = {r.name: r for r in exported.rows}
     fp32 = rows["FP32 onnxruntime (CPU)"].metrics
-    assert 0.2 < fp32["bev_iou"] < 0.999, "the tiny model must not be degenerate"
+    assert 0.2 < fp32["motion/bev_iou"] < 0.999, "the tiny model must not be degenerate"
     for name in ("INT8 (TensorRT QDQ) onnxruntime (CPU)", "INT8-CPU onnxruntime (CPU)"):
         m = rows[name].metrics
-        assert abs(m["bev_iou"] - fp32["bev_iou"]) <= 0.02, name
-        assert m["mask_agreement"] >= 0.97, name
+        assert abs(m["motion/bev_iou"] - fp32["motion/bev_iou"]) <= 0.02, name
+        assert m["motion/agreement"] >= 0.97, name
         assert rows[name].size_mb < rows["FP32 onnxruntime (CPU)"].size_mb
 
     model = onnx.load(str(exported.files["int8"]))
@@ -195,8 +135,12 @@ def test_manifest_records_what_deployment_needs(exported: Any, tiny_ckpt: Path) 
     ]
     (output,) = m["outputs"]
     assert output["name"] == "motion_logits" and output["shape"] == [1, 2, 64, 64]
-    assert output["classes"] == ["static", "moving"]
-    assert output["raw_ids"] == {"static": 9, "moving": 251}
+    assert (output["task"], output["key"]) == ("motion", "logits")
+    motion = m["tasks"]["motion"]  # the task's export_info, and its outputs
+    assert motion["outputs"] == {"logits": "motion_logits"}
+    assert motion["classes"] == ["static", "moving"]
+    assert motion["point_labels"] == {"static": 9, "moving": 251}
+    assert "argmax" in motion["decode"]
     assert (m["opset"], m["ir_version"], m["exporter"]) == (17, 8, "torchscript")
     assert m["libraries"]["onnx"] == onnx.__version__ and m["libraries"]["torch"]
     assert m["checkpoint_sha256"] == sha256_file(tiny_ckpt)
@@ -217,7 +161,7 @@ def test_fp16_onnx_is_float16_inside_with_float32_io(exported: Any) -> None:
     elem = {v.type.tensor_type.elem_type for v in (*model.graph.input, *model.graph.output)}
     assert elem == {onnx.TensorProto.FLOAT}
     parity = exported.manifest["reports"]["parity"]["onnxruntime_fp16"]
-    assert parity["mask_agreement"] >= 0.99 and parity["max_abs_diff"] < 0.1
+    assert parity["agreement_motion"] >= 0.99 and parity["max_abs_diff"] < 0.1
 
 
 def _fake_trtexec(tmp_path: Path) -> tuple[Path, Path]:
@@ -237,11 +181,11 @@ def _run_script(script: Path, tool: Path, version: str, **env: str) -> list[str]
 
 
 @pytest.mark.parametrize("name", ["jetson_xavier", "jetson_orin", "cpu"])
-def test_build_engine_script_per_target(name: str, tmp_path: Path) -> None:
+def test_build_engine_script_per_target(name: str, tmp_path: Path, compose_cfg: Any) -> None:
     from bevmtl.config import build
     from bevmtl.export.target import build_script
 
-    target = build(_compose("export", ["ckpt_path=x", f"export={name}"], tmp_path).export)
+    target = build(compose_cfg("export", ["ckpt_path=x", f"export={name}"], tmp_path).export)
     files = {"fp32": "model_fp32.onnx", "fp16": "model_fp16.onnx", "int8": "model_int8.onnx"}
     if name == "cpu":
         assert not target.engine
@@ -295,11 +239,11 @@ def test_export_folder_has_build_script(exported: Any) -> None:
     subprocess.run(["bash", "-n", str(script)], check=True)
 
 
-def test_bad_checkpoints_are_named(tiny_root: Path, tmp_path: Path) -> None:
+def test_bad_checkpoints_are_named(tiny_root: Path, tmp_path: Path, tiny_datamodule: Any) -> None:
     from bevmtl.checkpoint import CheckpointError
     from bevmtl.export import export_checkpoint
 
-    dm = _tiny_datamodule(tiny_root)
+    dm = tiny_datamodule(tiny_root)
     other = tmp_path / "other.ckpt"
     torch.save(
         {
@@ -308,7 +252,7 @@ def test_bad_checkpoints_are_named(tiny_root: Path, tmp_path: Path) -> None:
         },
         other,
     )
-    with pytest.raises(CheckpointError, match="'torch.nn.Identity' is not an allowed target"):
+    with pytest.raises(CheckpointError, match=r"'torch\.nn\.Identity' is not an allowed target"):
         export_checkpoint(other, dm, tmp_path / "out")
     with pytest.raises(CheckpointError, match="do not fit"):
         export_checkpoint(other, dm, tmp_path / "out", trusted_targets=["torch.nn.Identity"])
@@ -329,18 +273,27 @@ def test_bad_checkpoints_are_named(tiny_root: Path, tmp_path: Path) -> None:
 
 
 def test_wrong_grid_checkpoint_and_wrong_window_shape(
-    exported: Any, tiny_root: Path, tmp_path: Path
+    exported: Any, tiny_root: Path, tmp_path: Path, export_cfg: Any
 ) -> None:
-    from bevmtl.checkpoint import CheckpointError
-    from bevmtl.cli.export import run_export
+    from bevmtl.checkpoint import (
+        CheckpointError,
+        apply_trained_data,
+        check_data,
+        read_checkpoint,
+        stored_config,
+    )
+    from bevmtl.config import build
     from bevmtl.export import InputShapeError, OrtBackend, open_backend
     from bevmtl.export.graph import GraphIO, TensorSpec
 
-    cfg = export_cfg(
-        tiny_root, Path(exported.manifest["checkpoint"]), tmp_path, "data.num_frames=2"
-    )
-    with pytest.raises(CheckpointError, match="num_frames"):
-        run_export(cfg)
+    ckpt = Path(exported.manifest["checkpoint"])
+    cfg = export_cfg(tiny_root, ckpt, tmp_path, "data.num_frames=2", "data.grid.resolution=0.1")
+    stored = stored_config(read_checkpoint(ckpt), ckpt)
+    with pytest.raises(CheckpointError, match="num_frames"):  # a data module built by hand
+        check_data(stored, build(cfg.data), "ckpt_path=x")
+    apply_trained_data(cfg.data, stored, "ckpt_path=x")  # what bevmtl-export does first
+    assert cfg.data.num_frames == 3 and cfg.data.grid.resolution == 0.2
+    check_data(stored, build(cfg.data), "ckpt_path=x")
     ort = open_backend(exported.out_dir, "onnxruntime", "int8")
     with pytest.raises(InputShapeError, match=r"bev_t0 \(1, 3, 64, 64\)"):
         ort.run(np.zeros((3, 3, 32, 32), np.float32))
@@ -357,7 +310,9 @@ def test_wrong_grid_checkpoint_and_wrong_window_shape(
         open_backend(tmp_path, "onnxruntime", "fp32")
 
 
-def test_missing_calibration_set(exported: Any, tiny_root: Path, tmp_path: Path) -> None:
+def test_missing_calibration_set(
+    exported: Any, tiny_root: Path, tmp_path: Path, export_cfg: Any
+) -> None:
     from bevmtl.cli.export import run_export
     from bevmtl.export import CalibrationError
     from bevmtl.export.onnx import read_io
@@ -429,10 +384,12 @@ def test_tensorrt_engine_parity(exported: Any, tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_callback_exports_after_fast_dev_run(tiny_root: Path, tmp_path: Path) -> None:
+def test_callback_exports_after_fast_dev_run(
+    tiny_root: Path, tmp_path: Path, train_cfg: Any
+) -> None:
     from bevmtl.cli.train import train
 
-    cfg = _train_cfg(
+    cfg = train_cfg(
         tiny_root,
         tmp_path,
         "trainer.fast_dev_run=true",
@@ -453,3 +410,151 @@ def test_callback_exports_after_fast_dev_run(tiny_root: Path, tmp_path: Path) ->
         assert (out / v["file"]).is_file()
     assert (out / "evaluation.md").is_file() and not (out / "build_engine.sh").exists()
     assert m["reports"]["parity"]["onnxruntime_fp32"]["max_abs_diff"] <= 1e-4
+
+
+# ----------------------------------------------------------------------------- atomic export
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder``: relative path -> bytes."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
+
+
+def _temporaries(root: Path) -> list[Path]:
+    """Staging folders or files a write left under ``root`` (``.<name>.*.tmp``, ``.old-*``)."""
+    return sorted(p for p in root.rglob(".*") if ".tmp" in p.name or ".old-" in p.name)
+
+
+def _copy_export(exported: Any, folder: Path) -> Path:
+    import shutil
+
+    shutil.copytree(exported.out_dir, folder)
+    return folder
+
+
+#: A parity gate no export passes (a max abs difference is never below 0), fast settings.
+IMPOSSIBLE_PARITY = ("export=cpu", "options.evaluate=false", "options.parity_atol=-1.0")
+
+
+def test_failed_parity_gate_writes_nothing(
+    exported: Any, tiny_root: Path, tiny_ckpt: Path, tmp_path: Path, export_cfg: Any
+) -> None:
+    from bevmtl.cli.export import run_export
+    from bevmtl.export import ExportError, open_backend
+
+    fresh = tmp_path / "runs" / "fresh"
+    cfg = export_cfg(tiny_root, tiny_ckpt, tmp_path / "run", *IMPOSSIBLE_PARITY, f"out_dir={fresh}")
+    with pytest.raises(ExportError, match=r"parity_atol=-1\.0; the export was not written") as err:
+        run_export(cfg)
+    assert "\n" not in str(err.value) and f"out_dir={fresh}" in str(err.value)
+    assert not fresh.exists() and not list(fresh.parent.iterdir())  # no manifest, no staging
+
+    # over a previous complete export (and a file of the user's): all of it byte-identical
+    previous = _copy_export(exported, tmp_path / "previous")
+    (previous / "notes.txt").write_text("not part of the export\n")
+    before = _snapshot(previous)
+    cfg = export_cfg(
+        tiny_root, tiny_ckpt, tmp_path / "run", *IMPOSSIBLE_PARITY, f"out_dir={previous}"
+    )
+    with pytest.raises(ExportError, match="parity_atol"):
+        run_export(cfg)
+    assert _snapshot(previous) == before
+    assert not _temporaries(tmp_path), _temporaries(tmp_path)
+    assert open_backend(previous, "onnxruntime", "int8").precision == "int8"  # still deployable
+
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("x\n")
+    cfg = export_cfg(
+        tiny_root, tiny_ckpt, tmp_path / "run", "export=cpu", f"out_dir={not_a_folder}"
+    )
+    with pytest.raises(ExportError, match="exists and is not a folder"):
+        run_export(cfg)
+    assert not_a_folder.read_text() == "x\n"
+
+
+def test_export_over_a_previous_one_replaces_its_files_only(
+    exported: Any, tiny_root: Path, tiny_ckpt: Path, tmp_path: Path, export_cfg: Any
+) -> None:
+    from bevmtl.cli.export import run_export
+    from bevmtl.export import open_backend
+
+    previous = _copy_export(exported, tmp_path / "previous")  # the Orin export: fp16, script, ...
+    (previous / ".hydra").mkdir()  # the Hydra run folder bevmtl-export writes into by default
+    (previous / ".hydra" / "config.yaml").write_text("task_name: export\n")
+    (previous / "notes.txt").write_text("kept\n")
+    cfg = export_cfg(
+        tiny_root,
+        tiny_ckpt,
+        tmp_path,
+        "export=cpu",
+        "options.evaluate=false",
+        f"out_dir={previous}",
+    )
+    result = run_export(cfg)
+    assert sorted(p.name for p in previous.iterdir()) == [
+        ".hydra",
+        "manifest.json",
+        "model_fp32.onnx",
+        "model_int8.onnx",
+        "model_int8_cpu.onnx",
+        "notes.txt",
+    ]  # the Orin export's fp16 file, build script and evaluation went with it
+    assert (previous / ".hydra" / "config.yaml").read_text() == "task_name: export\n"
+    m = read_manifest(previous)
+    assert m["complete"] is True and m["target"]["name"] == "cpu"
+    for v in m["variants"].values():
+        assert v["sha256"] == sha256_file(previous / v["file"])
+    assert result.out_dir == previous
+    assert all(p.parent == previous and p.is_file() for p in result.files.values())
+    assert not _temporaries(tmp_path), _temporaries(tmp_path)
+    assert open_backend(previous, "onnxruntime", "int8_cpu").precision == "int8_cpu"
+
+
+def test_open_backend_refuses_missing_or_changed_variant_files(
+    exported: Any, tmp_path: Path
+) -> None:
+    from bevmtl.export import ManifestError, open_backend
+    from bevmtl.infer import StreamingSegmenter
+
+    folder = _copy_export(exported, tmp_path / "export")
+    fp32 = folder / "model_fp32.onnx"
+    original = fp32.read_bytes()
+
+    def refused(pattern: str, precision: str = "fp32") -> None:
+        for opener in (
+            lambda: open_backend(folder, "onnxruntime", precision),
+            lambda: StreamingSegmenter.from_export(folder, precision=precision),
+        ):
+            with pytest.raises(ManifestError, match=pattern) as err:
+                opener()
+            assert "\n" not in str(err.value)
+
+    fp32.write_bytes(original[: len(original) // 2])  # truncated
+    refused(rf"model_fp32\.onnx: {len(original) // 2} bytes, .*manifest\.json records")
+    changed = bytearray(original)
+    changed[-1] ^= 1  # same size, another byte
+    fp32.write_bytes(bytes(changed))
+    refused(r"model_fp32\.onnx: sha256 differs from the one .*manifest\.json records")
+    fp32.write_bytes(original)
+    assert open_backend(folder, "onnxruntime", "fp32").precision == "fp32"
+    (folder / "model_int8.onnx").unlink()
+    refused(r"model_int8\.onnx: listed by .*manifest\.json \(int8 variant\) but not there", "int8")
+    assert open_backend(folder, "onnxruntime", "int8_cpu").precision == "int8_cpu"
+
+    path = folder / "manifest.json"
+    manifest = json.loads(path.read_text())
+    path.write_text(json.dumps({**manifest, "complete": False}))
+    refused("marked complete=False: not a finished export")
+    # written before the mark existed: it reads unless its own reports record a failed gate
+    old = json.loads(json.dumps({k: v for k, v in manifest.items() if k != "complete"}))
+    path.write_text(json.dumps(old))
+    assert read_manifest(folder)["num_frames"] == 3
+    old["reports"]["parity"]["onnxruntime_fp32"]["max_abs_diff"] = 0.5
+    path.write_text(json.dumps(old))
+    refused(r"records a failed parity check \(FP32 max abs logit difference 0\.5 above")
+    outside = json.loads(json.dumps(manifest))
+    outside["variants"]["fp32"]["file"] = "../model_fp32.onnx"
+    path.write_text(json.dumps(outside))
+    refused("is not the name of a file in the export folder")

@@ -9,8 +9,6 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
-from test_export import export_cfg, trained_checkpoint
-from test_training import _tiny_datamodule
 
 from bevmtl.data.labels import RAW_MOVING, RAW_STATIC
 from bevmtl.data.semantickitti import SemanticKITTISequence, read_label, read_scan
@@ -19,12 +17,15 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def ckpt(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return trained_checkpoint(tiny_root, tmp_path_factory.mktemp("trained"))
+def ckpt(tiny_ckpt: Path) -> Path:
+    """The tiny model trained on ``tiny_root`` (conftest's ``tiny_ckpt``)."""
+    return tiny_ckpt
 
 
 @pytest.fixture(scope="module")
-def export_dir(tiny_root: Path, ckpt: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+def export_dir(
+    tiny_root: Path, ckpt: Path, export_cfg: Any, tmp_path_factory: pytest.TempPathFactory
+) -> Path:
     from bevmtl.cli.export import run_export
 
     out = tmp_path_factory.mktemp("export")
@@ -32,7 +33,7 @@ def export_dir(tiny_root: Path, ckpt: Path, tmp_path_factory: pytest.TempPathFac
     return out
 
 
-def _batch_predictions(root: Path, ckpt: Path) -> list[dict[str, Any]]:
+def _batch_predictions(datamodule: Any, ckpt: Path) -> list[dict[str, Any]]:
     """Per validation window (sequence 01, in order): logits, BEV mask and per-point flags as
     batch evaluation computes them (data pipeline + model + task decoding)."""
     from bevmtl.checkpoint import load_model
@@ -40,7 +41,7 @@ def _batch_predictions(root: Path, ckpt: Path) -> list[dict[str, Any]]:
 
     model, _ = load_model(ckpt)
     task = model.tasks["motion"]
-    ds = _tiny_datamodule(root).dataset("val")
+    ds = datamodule.dataset("val")
     out = []
     for i in range(len(ds)):
         sample = ds[i]
@@ -52,11 +53,13 @@ def _batch_predictions(root: Path, ckpt: Path) -> list[dict[str, Any]]:
     return out
 
 
-def test_streaming_matches_batch_evaluation(tiny_root: Path, ckpt: Path, export_dir: Path) -> None:
+def test_streaming_matches_batch_evaluation(
+    tiny_root: Path, ckpt: Path, export_dir: Path, tiny_datamodule: Any
+) -> None:
     from bevmtl.infer import StreamingSegmenter
 
     seq = SemanticKITTISequence(tiny_root / "sequences" / "01")
-    batch = _batch_predictions(tiny_root, ckpt)
+    batch = _batch_predictions(tiny_datamodule(tiny_root), ckpt)
     assert len(batch) == len(seq)
     assert any(b["mask"].any() for b in batch), "the model must predict some moving cells"
     for seg in (
@@ -67,9 +70,9 @@ def test_streaming_matches_batch_evaluation(tiny_root: Path, ckpt: Path, export_
             result = seg.step(seq.scan(i), seq.poses[i])
             assert result.padded == tuple(k > i for k in range(3))
             assert seg.history == min(i + 1, 2)
-            np.testing.assert_allclose(result.logits, ref["logits"], atol=1e-4)
-            np.testing.assert_array_equal(result.mask, ref["mask"])
-            np.testing.assert_array_equal(result.moving, ref["flags"])
+            np.testing.assert_allclose(result.raw["motion_logits"], ref["logits"], atol=1e-4)
+            np.testing.assert_array_equal(result.decoded["motion"]["moving"], ref["mask"])
+            np.testing.assert_array_equal(result.points["motion"]["moving"], ref["flags"])
         seg.reset()
         assert seg.history == 0
         assert seg.step(seq.scan(3), seq.poses[3]).padded == (False, True, True)
@@ -91,9 +94,11 @@ def test_int8_stream_agrees_and_non_finite_points_are_static(export_dir: Path) -
         pose = np.eye(4)
         pose[0, 3] = 0.5 * k
         a, b = seg32.step(pts, pose), seg8.step(pts, pose)
-        assert a.moving.shape == (500,) and not a.moving[:10].any() and not b.moving[:10].any()
+        pa, pb = a.points["motion"]["moving"], b.points["motion"]["moving"]
+        assert pa.shape == (500,) and not pa[:10].any() and not pb[:10].any()
         assert (a.cells[:10] == -1).all() and (a.cells[10:] >= 0).all()
-        assert a.mask.shape == (64, 64) and (a.mask == b.mask).mean() >= 0.97
+        ma, mb = a.decoded["motion"]["moving"], b.decoded["motion"]["moving"]
+        assert ma.shape == (64, 64) and (ma == mb).mean() >= 0.97
 
 
 def test_segmenter_rejects_mismatched_backends_and_scans(export_dir: Path) -> None:
@@ -103,7 +108,8 @@ def test_segmenter_rejects_mismatched_backends_and_scans(export_dir: Path) -> No
 
     backend = open_backend(export_dir, "onnxruntime", "fp32")
     with pytest.raises(ValueError, match=r"takes windows \(3, 3, 64, 64\)"):
-        StreamingSegmenter(backend, BEVEncoder(), num_frames=3)  # the default 480 x 320 grid
+        model = StreamingSegmenter.from_export(export_dir).model
+        StreamingSegmenter(backend, BEVEncoder(), 3, model)  # the default 480 x 320 grid
     seg = StreamingSegmenter.from_export(export_dir)
     with pytest.raises(ValueError, match=r"points must be \(N, 4\)"):
         seg.step(np.zeros((10, 3)), np.eye(4))
@@ -112,12 +118,17 @@ def test_segmenter_rejects_mismatched_backends_and_scans(export_dir: Path) -> No
 
 
 def test_infer_cli_writes_official_labels(
-    tiny_root: Path, ckpt: Path, export_dir: Path, tmp_path: Path, capsys: Any
+    tiny_root: Path,
+    ckpt: Path,
+    export_dir: Path,
+    tiny_datamodule: Any,
+    tmp_path: Path,
+    capsys: Any,
 ) -> None:
     from bevmtl.cli.infer import main
 
     seq_dir = tiny_root / "sequences" / "01"
-    batch = _batch_predictions(tiny_root, ckpt)
+    batch = _batch_predictions(tiny_datamodule(tiny_root), ckpt)
     assert (
         main(["--ckpt", str(ckpt), "--sequence", str(seq_dir), "--out", str(tmp_path / "a")]) == 0
     )

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -140,9 +141,9 @@ def test_single_plots_edge_cases(tmp_path: Path) -> None:
         plot_confusion_matrix(np.zeros((3, 3)), tmp_path / "bad.png")
 
 
-def test_eval_writes_report_consistent_with_bev_iou(tmp_path: Path) -> None:
-    from test_training import TINY, _compose, _train_cfg
-
+def test_eval_writes_report_consistent_with_bev_iou(
+    tmp_path: Path, compose_cfg: Any, train_cfg: Any, tiny_overrides: list[str]
+) -> None:
     from bevmtl.cli.eval import evaluate
     from bevmtl.cli.train import train
     from bevmtl.data.synth import SynthConfig, generate_dataset
@@ -153,12 +154,12 @@ def test_eval_writes_report_consistent_with_bev_iou(tmp_path: Path) -> None:
         SynthConfig(num_sequences=2, num_frames=4, num_azimuth=400, quiet_stretches=0, seed=3),
     )
     run = tmp_path / "run"
-    train(_train_cfg(root, run, "test_after_fit=false", "trainer.limit_train_batches=1"))
-    ev = _compose(
+    train(train_cfg(root, run, "test_after_fit=false", "trainer.limit_train_batches=1"))
+    ev = compose_cfg(
         "eval",
         [
             f"data.root={root}",
-            *TINY[:6],
+            *tiny_overrides[:6],
             f"ckpt_path={run / 'checkpoints' / 'last.ckpt'}",
             "split=val",
             "write_predictions=false",

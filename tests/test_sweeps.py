@@ -11,13 +11,14 @@ import json
 import os
 import subprocess
 import sys
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
 from hydra import compose, initialize_config_module
 from hydra.core.global_hydra import GlobalHydra
-from test_training import TINY, _compose
 
 import bevmtl.conf
 from bevmtl.cli.report import collect, format_csv, format_markdown
@@ -48,11 +49,13 @@ def _run(cmd: list[str], cwd: Path, timeout: int = 300) -> subprocess.CompletedP
     )
 
 
-def test_every_ablation_row_exists_and_differs_as_in_table_2(tmp_path: Path) -> None:
+def test_every_ablation_row_exists_and_differs_as_in_table_2(
+    tmp_path: Path, compose_cfg: Any
+) -> None:
     assert [n for n in _names("experiment") if n.startswith("ablation_")] == sorted(ROWS)
     heads = {}
     for row in ROWS:
-        cfg = _compose("train", [f"experiment={row}", "data.root=unused"], tmp_path)
+        cfg = compose_cfg("train", [f"experiment={row}", "data.root=unused"], tmp_path)
         assert cfg.label, row
         head = cfg.tasks.motion.head
         heads[row] = (head.single_encoder, head.residual, head.joint_features, head.in_channels)
@@ -76,8 +79,8 @@ def test_every_hparams_search_config_composes(name: str, tmp_path: Path) -> None
 
 
 @pytest.mark.parametrize("trainer", _names("trainer"))
-def test_every_trainer_preset_composes(trainer: str, tmp_path: Path) -> None:
-    cfg = _compose("train", [f"trainer={trainer}", "data.root=unused"], tmp_path)
+def test_every_trainer_preset_composes(trainer: str, tmp_path: Path, compose_cfg: Any) -> None:
+    cfg = compose_cfg("train", [f"trainer={trainer}", "data.root=unused"], tmp_path)
     assert cfg.trainer._target_ == "pytorch_lightning.Trainer"
     if trainer.startswith("ddp"):
         assert cfg.trainer.num_nodes == 1 and cfg.trainer.use_distributed_sampler
@@ -155,11 +158,11 @@ def test_collector_rejects_a_folder_without_runs(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------- subprocesses
 
 
-def _tiny(root: Path) -> list[str]:
+def _tiny(root: Path, tiny: Sequence[str]) -> list[str]:
     # every validation batch (the DDP comparison needs the whole split) and no loggers
     return [
         f"data.root={root}",
-        *[o for o in TINY if not o.startswith("trainer.limit_val")],
+        *[o for o in tiny if not o.startswith("trainer.limit_val")],
         "trainer.limit_val_batches=null",
         "trainer.check_val_every_n_epoch=1",
         "trainer.val_check_interval=null",
@@ -171,14 +174,16 @@ def _tiny(root: Path) -> list[str]:
 
 
 @pytest.mark.slow
-def test_multirun_of_two_presets_gives_a_two_row_table(tiny_root: Path, tmp_path: Path) -> None:
+def test_multirun_of_two_presets_gives_a_two_row_table(
+    tiny_root: Path, tmp_path: Path, tiny_overrides: list[str]
+) -> None:
     sweep = tmp_path / "sweep"
     done = _run(
         [
             *TRAIN,
             "-m",
             "experiment=ablation_single_mul,ablation_single_sub",
-            *_tiny(tiny_root),
+            *_tiny(tiny_root, tiny_overrides),
             f"hydra.sweep.dir={sweep}",
         ],
         tmp_path,
@@ -199,7 +204,9 @@ def test_multirun_of_two_presets_gives_a_two_row_table(tiny_root: Path, tmp_path
 
 
 @pytest.mark.slow
-def test_optuna_search_returns_the_metric(tiny_root: Path, tmp_path: Path) -> None:
+def test_optuna_search_returns_the_metric(
+    tiny_root: Path, tmp_path: Path, tiny_overrides: list[str]
+) -> None:
     sweep = tmp_path / "optuna"
     done = _run(
         [
@@ -207,7 +214,7 @@ def test_optuna_search_returns_the_metric(tiny_root: Path, tmp_path: Path) -> No
             "hparams_search=optuna",
             "hydra.sweeper.n_trials=2",
             "hydra.sweeper.sampler.n_startup_trials=2",
-            *_tiny(tiny_root),
+            *_tiny(tiny_root, tiny_overrides),
             f"hydra.sweep.dir={sweep}",
         ],
         tmp_path,
@@ -220,7 +227,9 @@ def test_optuna_search_returns_the_metric(tiny_root: Path, tmp_path: Path) -> No
 
 
 @pytest.mark.slow
-def test_ddp_on_two_cpu_processes_matches_one_process(tiny_root: Path, tmp_path: Path) -> None:
+def test_ddp_on_two_cpu_processes_matches_one_process(
+    tiny_root: Path, tmp_path: Path, compose_cfg: Any, tiny_overrides: list[str]
+) -> None:
     """Validation metrics of a 2-process run equal a 1-process evaluation of the same weights.
 
     Each rank validates half of the split (DistributedSampler, 6 windows: no padding) and
@@ -230,14 +239,17 @@ def test_ddp_on_two_cpu_processes_matches_one_process(tiny_root: Path, tmp_path:
     from bevmtl.cli.eval import evaluate
 
     out = tmp_path / "ddp"
-    done = _run([*TRAIN, "trainer=ddp_cpu", *_tiny(tiny_root), f"hydra.run.dir={out}"], tmp_path)
+    done = _run(
+        [*TRAIN, "trainer=ddp_cpu", *_tiny(tiny_root, tiny_overrides), f"hydra.run.dir={out}"],
+        tmp_path,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     ckpt = out / "checkpoints" / "last.ckpt"
     assert ckpt.exists()
-    ev = _compose(
+    ev = compose_cfg(
         "eval",
-        [f"data.root={tiny_root}", *TINY[:6], f"ckpt_path={ckpt}", "split=val"],
+        [f"data.root={tiny_root}", *tiny_overrides[:6], f"ckpt_path={ckpt}", "split=val"],
         tmp_path / "ev",
     )
     single = evaluate(ev)

@@ -247,7 +247,13 @@ def test_cli_writes_tiny_dataset(tmp_path: Path, capsys: pytest.CaptureFixture[s
     for name in ("00", "01"):
         seq = SemanticKITTISequence(root / "sequences" / name)
         assert len(seq) == 2 and len(seq.scan(1)) > 0
-    assert synth_main(argv) == 1  # exists, no --overwrite
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:  # exists, no --overwrite: one line, exit 2
+        synth_main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bevmtl-synth: error: ") and err.count("\n") == 1
+    assert "sequences 00, 01 already exist" in err and "--overwrite" in err
     assert synth_main([*argv, "--overwrite", "--no-progress"]) == 0
 
 

@@ -4,78 +4,38 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
-from hydra import compose, initialize_config_module
-from hydra.core.global_hydra import GlobalHydra
-from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, open_dict
 
 from bevmtl.data.datamodule import BEVDataModule, collate_windows
 from bevmtl.data.semantickitti import DataError, SemanticKITTISequence
 
-TINY = [
-    "data.splits={train:['00'],val:['01'],test:['01']}",
-    "data.grid.x_range=[0.0,12.8]",
-    "data.grid.y_range=[-6.4,6.4]",
-    "data.grid.resolution=0.2",
-    "data.min_moving_points=0",
-    "data.batch_size=2",
-    "tasks.motion.head.encoder_widths=[8,8,16]",
-    "tasks.motion.head.joint_widths=[16,16,16,16]",
-    "trainer.max_epochs=1",
-    "trainer.limit_train_batches=2",
-    "trainer.limit_val_batches=2",
-    "trainer.limit_test_batches=2",
-    "logger=none",
-]
 
-
-def _tiny_datamodule(root: Path) -> BEVDataModule:
-    from bevmtl.geometry import BEVGrid
-
-    return BEVDataModule(
-        str(root),
-        splits={"train": ["00"], "val": ["01"]},
-        test_split="val",
-        grid=BEVGrid(x_range=(0, 12.8), y_range=(-6.4, 6.4), resolution=0.2),
-        min_moving_points=0,
-    )
-
-
-def _compose(name: str, overrides: list[str], out: Path) -> DictConfig:
-    GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
-        cfg = compose(name, overrides=overrides, return_hydra_config=True)
-    HydraConfig.instance().set_config(cfg)
-    with open_dict(cfg):
-        cfg.paths.output_dir = str(out)
-    return cfg
-
-
-def _train_cfg(root: Path, out: Path, *extra: str) -> DictConfig:
-    return _compose("train", [f"data.root={root}", *TINY, *extra], out)
-
-
-def test_every_experiment_composes(tiny_root: Path, tmp_path: Path) -> None:
+def test_every_experiment_composes(tiny_root: Path, tmp_path: Path, compose_cfg: Any) -> None:
     import bevmtl.conf
 
     for p in sorted((Path(bevmtl.conf.__file__).parent / "experiment").glob("*.yaml")):
-        cfg = _compose("train", [f"experiment={p.stem}", f"data.root={tiny_root}"], tmp_path)
+        cfg = compose_cfg("train", [f"experiment={p.stem}", f"data.root={tiny_root}"], tmp_path)
         assert cfg.model.tasks, p.name
 
 
-def test_datamodule_samples_and_collate(tiny_root: Path) -> None:
-
-    dm = _tiny_datamodule(tiny_root)
+def test_datamodule_samples_and_collate(tiny_root: Path, tiny_datamodule: Any) -> None:
+    dm = tiny_datamodule(tiny_root)
     dm.setup("fit")
     sample = dm.datasets["train"][2]
     assert sample["bev"].shape == (3, 3, 64, 64)
     assert sample["motion"].dtype == torch.int64 and sample["motion"].shape == (64, 64)
     n = len(SemanticKITTISequence(tiny_root / "sequences" / "00").scan(2))
     assert sample["point_cells"].shape == (n,) and sample["point_motion"].shape == (n,)
-    assert sample["meta"] == {"sequence": "00", "frame": 2, "padded": [False] * 3, "num_points": n}
+    assert sample["meta"] == {
+        "sequence": "00",
+        "frame": 2,
+        "padded": [False] * 3,
+        "num_points": n,
+        "num_raw_points": n,  # every point of the .bin is finite: no "point_kept" mask
+    }
     unlabelled = {k: v for k, v in sample.items() if k not in ("motion", "point_motion")}
     batch = collate_windows([sample, unlabelled])
     assert batch["bev"].shape == (2, 3, 3, 64, 64)
@@ -106,15 +66,17 @@ def test_frame_filter_and_bad_root(tiny_root: Path, tmp_path: Path) -> None:
         BEVDataModule(str(tiny_root), grid=BEVGrid(x_range=(0, 10), resolution=0.1))
 
 
-def test_fast_dev_run_through_hydra(tiny_root: Path, tmp_path: Path) -> None:
+def test_fast_dev_run_through_hydra(tiny_root: Path, tmp_path: Path, train_cfg: Any) -> None:
     from bevmtl.cli.train import train
 
-    cfg = _train_cfg(tiny_root, tmp_path, "trainer.fast_dev_run=true")
+    cfg = train_cfg(tiny_root, tmp_path, "trainer.fast_dev_run=true")
     metrics = train(cfg)
     assert torch.isfinite(torch.tensor(metrics["train/loss_epoch"]))
 
 
-def test_train_eval_resume_and_weights_only(tiny_root: Path, tmp_path: Path) -> None:
+def test_train_eval_resume_and_weights_only(
+    tiny_root: Path, tmp_path: Path, compose_cfg: Any, train_cfg: Any, tiny_overrides: list[str]
+) -> None:
     from bevmtl.cli.eval import evaluate
     from bevmtl.cli.train import train
 
@@ -124,7 +86,7 @@ def test_train_eval_resume_and_weights_only(tiny_root: Path, tmp_path: Path) -> 
         "trainer.limit_train_batches=null",
         "trainer.limit_val_batches=null",
     )
-    metrics = train(_train_cfg(tiny_root, out, *full, "trainer.max_epochs=4"))
+    metrics = train(train_cfg(tiny_root, out, *full, "trainer.max_epochs=4"))
     ckpt = out / "checkpoints" / "last.ckpt"
     assert ckpt.exists()
     raw = torch.load(ckpt, map_location="cpu", weights_only=True)  # no OmegaConf objects inside
@@ -134,9 +96,9 @@ def test_train_eval_resume_and_weights_only(tiny_root: Path, tmp_path: Path) -> 
 
     # Evaluating the last checkpoint on the validation split reproduces the last epoch's figures
     # (the loss is continuous, so agreement to 1e-5 means the same weights, data and metric).
-    ev = _compose(
+    ev = compose_cfg(
         "eval",
-        [f"data.root={tiny_root}", *TINY[:6], f"ckpt_path={ckpt}", "split=val"],
+        [f"data.root={tiny_root}", *tiny_overrides[:6], f"ckpt_path={ckpt}", "split=val"],
         tmp_path / "eval",
     )
     scores = evaluate(ev)
@@ -151,13 +113,15 @@ def test_train_eval_resume_and_weights_only(tiny_root: Path, tmp_path: Path) -> 
 
     # resume continues from the checkpoint's step
     out2 = tmp_path / "resumed"
-    train(_train_cfg(tiny_root, out2, *full, "trainer.max_epochs=5", f"ckpt_path={ckpt}"))
+    train(train_cfg(tiny_root, out2, *full, "trainer.max_epochs=5", f"ckpt_path={ckpt}"))
     resumed = torch.load(out2 / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert resumed["global_step"] == step + 3  # one more epoch, not five
     assert resumed["epoch"] == 4
 
 
-def test_eval_rejects_another_architecture(tiny_root: Path, tmp_path: Path) -> None:
+def test_eval_rejects_another_architecture(
+    tiny_root: Path, tmp_path: Path, compose_cfg: Any, tiny_overrides: list[str]
+) -> None:
     from bevmtl.checkpoint import CheckpointError
     from bevmtl.cli.eval import evaluate
 
@@ -169,36 +133,40 @@ def test_eval_rejects_another_architecture(tiny_root: Path, tmp_path: Path) -> N
         },
         ckpt,
     )
-    ev = _compose("eval", [f"data.root={tiny_root}", *TINY[:6], f"ckpt_path={ckpt}"], tmp_path)
+    ev = compose_cfg(
+        "eval", [f"data.root={tiny_root}", *tiny_overrides[:6], f"ckpt_path={ckpt}"], tmp_path
+    )
     with pytest.raises(CheckpointError, match="not an allowed target"):
         evaluate(ev)
-    trusting = [f"data.root={tiny_root}", *TINY[:6], f"ckpt_path={ckpt}"]
-    ev = _compose("eval", [*trusting, "trusted_targets=[torch.nn.Identity]"], tmp_path)
+    trusting = [f"data.root={tiny_root}", *tiny_overrides[:6], f"ckpt_path={ckpt}"]
+    ev = compose_cfg("eval", [*trusting, "trusted_targets=[torch.nn.Identity]"], tmp_path)
     with pytest.raises(CheckpointError, match="do not fit"):
         evaluate(ev)
-    ev = _compose(
-        "eval", [f"data.root={tiny_root}", *TINY[:6], f"ckpt_path={tmp_path / 'no.ckpt'}"], tmp_path
+    ev = compose_cfg(
+        "eval",
+        [f"data.root={tiny_root}", *tiny_overrides[:6], f"ckpt_path={tmp_path / 'no.ckpt'}"],
+        tmp_path,
     )
     with pytest.raises(CheckpointError, match="file not found"):
         evaluate(ev)
 
 
-def test_unknown_task_and_experiment_names(tmp_path: Path) -> None:
+def test_unknown_task_and_experiment_names(tmp_path: Path, compose_cfg: Any) -> None:
     from hydra.errors import MissingConfigException
 
     with pytest.raises(MissingConfigException, match="task"):
-        _compose("train", ["task=[nosuchtask]"], tmp_path)
+        compose_cfg("train", ["task=[nosuchtask]"], tmp_path)
     with pytest.raises(MissingConfigException, match="experiment"):
-        _compose("train", ["experiment=nosuch"], tmp_path)
+        compose_cfg("train", ["experiment=nosuch"], tmp_path)
 
 
-def test_limoseg_overfits_one_synthetic_batch(tiny_root: Path) -> None:
+def test_limoseg_overfits_one_synthetic_batch(tiny_root: Path, tiny_datamodule: Any) -> None:
     """The real head and task learn one batch of real synthetic windows to IoU >= 0.95."""
     from bevmtl.heads import MotionSegHead
     from bevmtl.tasks import MotionSegTask
 
     torch.manual_seed(0)
-    dm = _tiny_datamodule(tiny_root)
+    dm = tiny_datamodule(tiny_root)
     dm.setup("fit")
     ds = dm.datasets["train"]
     batch = collate_windows([ds[i] for i in (2, 3)])
@@ -235,5 +203,6 @@ def test_main_job_trains_evaluates_and_draws(tiny_root: Path, tmp_path: Path) ->
     assert (tmp_path / "main" / "metrics.md").read_text().startswith("| metric | value |")
     (picture,) = result["pictures"]
     img = mpimg.imread(picture)
-    # three panels of the quickstart grid (128 x 96 cells at 0.2 m), enlarged 4x, 8 px gaps
-    assert img.shape[:2] == (4 * 128, 3 * 4 * 96 + 2 * 8)
+    # frames, then the motion task's ground truth, prediction and errors: four panels of the
+    # quickstart grid (128 x 96 cells at 0.2 m), enlarged 4x, with 8 px gaps
+    assert img.shape[:2] == (4 * 128, 4 * 4 * 96 + 3 * 8)

@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import torch
-from test_training import TINY, _compose, _train_cfg
 
 from bevmtl.data.labels import IGNORE, MOVING, STATIC
 from bevmtl.models.residual import ResidualLayer
@@ -103,19 +103,21 @@ def test_upscale_and_render_panels(tmp_path: Path):
     assert not list(tmp_path.glob(".*tmp*"))
 
 
-def test_bevmtl_viz_end_to_end(tiny_root: Path, tmp_path: Path):
+def test_bevmtl_viz_end_to_end(
+    tiny_root: Path, tmp_path: Path, compose_cfg: Any, train_cfg: Any, tiny_overrides: list[str]
+):
     from PIL import Image
 
     from bevmtl.cli.train import train
     from bevmtl.cli.viz import render
 
     out = tmp_path / "run"
-    train(_train_cfg(tiny_root, out, "test_after_fit=false"))
-    cfg = _compose(
+    train(train_cfg(tiny_root, out, "test_after_fit=false"))
+    cfg = compose_cfg(
         "viz",
         [
             f"data.root={tiny_root}",
-            *TINY[:6],
+            *tiny_overrides[:6],
             f"ckpt_path={out / 'checkpoints' / 'last.ckpt'}",
             "windows=[1,3]",
             "animate=true",
@@ -132,12 +134,16 @@ def test_bevmtl_viz_end_to_end(tiny_root: Path, tmp_path: Path):
     }
     with Image.open(tmp_path / "viz" / "sequence_01.gif") as gif:
         assert gif.n_frames == 6  # every window of the validation sequence
-    bad = _compose("viz", [f"data.root={tiny_root}", *TINY[:6], "windows=[99]"], tmp_path / "v2")
+    bad = compose_cfg(
+        "viz", [f"data.root={tiny_root}", *tiny_overrides[:6], "windows=[99]"], tmp_path / "v2"
+    )
     with pytest.raises(IndexError, match="windows: 99"):
         render(bad)
 
 
-def test_callback_logs_validation_images_to_tensorboard(tiny_root: Path, tmp_path: Path):
+def test_callback_logs_validation_images_to_tensorboard(
+    tiny_root: Path, tmp_path: Path, compose_cfg: Any, tiny_overrides: list[str]
+):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     from bevmtl.cli.train import train
@@ -145,15 +151,18 @@ def test_callback_logs_validation_images_to_tensorboard(tiny_root: Path, tmp_pat
     out = tmp_path / "run"
     # Lightning's fast_dev_run swaps every logger for a dummy one, so this is the same one-batch
     # run spelt out: one epoch of one training and one validation batch with real loggers.
-    overrides = [o for o in TINY if o != "logger=none"]
+    overrides = [o for o in tiny_overrides if o != "logger=none"]
     train(
-        _train_cfg_list(
-            tiny_root,
+        compose_cfg(
+            "train",
+            [
+                f"data.root={tiny_root}",
+                *overrides,
+                "trainer.limit_train_batches=1",
+                "trainer.limit_val_batches=1",
+                "test_after_fit=false",
+            ],
             out,
-            overrides,
-            "trainer.limit_train_batches=1",
-            "trainer.limit_val_batches=1",
-            "test_after_fit=false",
         )
     )
     events = EventAccumulator(str(out / "tensorboard"), size_guidance={"images": 0})
@@ -162,7 +171,3 @@ def test_callback_logs_validation_images_to_tensorboard(tiny_root: Path, tmp_pat
     assert len(tags) == 4 and all(t.startswith("val/motion/bev_01_") for t in tags)
     image = events.Images(tags[0])[0]
     assert image.height >= 256 and image.width > image.height
-
-
-def _train_cfg_list(root: Path, out: Path, base: list[str], *extra: str):
-    return _compose("train", [f"data.root={root}", *base, *extra], out)

@@ -11,20 +11,23 @@ rasterising one scan, the labels of frame t, and the whole window as the data pi
 synthetic generator's scans per second. It pins itself to one core and BLAS/OpenMP to one
 thread, so the figures are single-core ones.
 
-``model`` builds the configured LiMoSeg model (``conf/train.yaml`` defaults, any overrides
-after ``--``) and prints parameters, FP32 size, GMAC per inference at the configured grid,
-batch-1 CPU latency with 1 and 2 threads (eager, NCHW and channels-last), training samples/s,
-and data-loader samples/s measured on its own.
+``model`` builds the configured model (``conf/train.yaml`` defaults, any overrides after
+``--``) and prints parameters, FP32 size, GMAC per inference at the configured grid (the whole
+model, its backbone and each task), batch-1 CPU latency of the whole model with 1 and 2 threads
+(eager, NCHW and channels-last), training samples/s (every task's loss on a real batch), and
+data-loader samples/s measured on its own.
 
 ``multitask`` compares the inference cost (parameters, GMAC, batch-1 CPU latency) of
-``experiment=multitask`` against its detection-only and motion-only models run separately.
+``experiment=multitask`` (any overrides, e.g. ``task=[detection,motion,bev_semseg]``) against
+each of its tasks run alone (``<task> alone``: without the backbone where the task runs without
+one), and prints the multi-task model's cost as a fraction of the single-task models' summed.
 
 ``export`` exports a checkpoint (``conf/export.yaml``; overrides as for ``bevmtl-export``) into a
 temporary folder (or ``--out``) and prints the paper's Table 3 for this machine: every variant
-(FP32 PyTorch, FP32/FP16/INT8 onnxruntime, TensorRT and CUDA PyTorch where present) with its
-validation IoU, batch-1 latency (median / p90, ``--threads`` CPU threads) and size; with
-``--stream-sequence`` also the end-to-end streaming frames per second of each onnxruntime
-variant (reading, preprocessing, network, decoding):
+(FP32 PyTorch, FP32/FP16/INT8 onnxruntime, TensorRT and CUDA PyTorch where present) with
+every task's validation metrics, batch-1 latency (median / p90, ``--threads`` CPU threads) and
+size; with ``--stream-sequence`` also the end-to-end streaming frames per second of each
+onnxruntime variant (reading, preprocessing, network, decoding):
 
     bevmtl-bench export ckpt_path=outputs/main/checkpoints/last.ckpt export=cpu \
         data.grid.x_range=[0,25.6] data.grid.y_range=[-9.6,9.6] data.grid.resolution=0.2 \
@@ -47,6 +50,7 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
+from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -142,7 +146,8 @@ def bench_generator(frames: int, repeat: int) -> None:
 
 
 def bench_model(overrides: list[str], repeat: int, train_steps: int, loader_batches: int) -> None:
-    """Print model size, MACs, latency and training/data-loader throughput."""
+    """Print model size, MACs (whole model, backbone and each task), latency and
+    training/data-loader throughput."""
     import torch
     from hydra import compose, initialize_config_module
 
@@ -154,41 +159,61 @@ def bench_model(overrides: list[str], repeat: int, train_steps: int, loader_batc
     grid = build(cfg.data.grid)
     t, c = int(cfg.data.num_frames), len(cfg.data.channels)
     model = build(cfg.model).eval()
-    x = torch.rand(1, t, c, *grid.shape)
-    print(f"model: {[*model.tasks]} at {grid.shape[0]}x{grid.shape[1]} cells, T={t}, C={c}")
+    tasks = dict(model.named_tasks())
+    batch = {"bev": torch.rand(1, t, c, *grid.shape)}
+    print(f"model: {[*tasks]} at {grid.shape[0]}x{grid.shape[1]} cells, T={t}, C={c}")
     print(f"  parameters {count_parameters(model):,}   FP32 {fp32_size_mb(model):.2f} MB")
-    head = model.tasks["motion"].head if "motion" in model.tasks else model
-    macs = count_macs(head, (x,))
+    macs = count_macs(model, (batch,))
+    features = None
     if model.backbone is not None:
-        macs += count_macs(model.backbone, (x[:, 0],))
-    print(f"  {macs / 1e9:.2f} GMAC per inference (T={t} frames)")
+        backbone_macs = count_macs(model.backbone, (batch["bev"][:, 0],))
+        print(
+            f"  backbone: {count_parameters(model.backbone):,} parameters, "
+            f"{backbone_macs / 1e9:.3f} GMAC"
+        )
+        with torch.no_grad():
+            features = model.backbone(batch["bev"][:, 0])
+    for name, task in tasks.items():
+        task_macs = count_macs(task, (features, batch))
+        print(f"  task {name}: {count_parameters(task):,} parameters, {task_macs / 1e9:.3f} GMAC")
+    print(f"  {macs / 1e9:.2f} GMAC per inference (T={t} frames, every task)")
     for threads in (1, 2):
         for cl in (False, True):
-            med, p90 = latency_ms(head, (x,), threads=threads, repeat=repeat, channels_last=cl)
+            med, p90 = latency_ms(model, (batch,), threads=threads, repeat=repeat, channels_last=cl)
             layout = "channels-last" if cl else "NCHW"
             print(f"  latency batch 1, {threads} thread(s), {layout:13s}: {med:7.1f} ms", end="")
             print(f" (p90 {p90:.1f})")
-    # Training throughput on random data (the loader is measured separately below).
+    # The data: the tasks' requests first, so that the batches carry every task's labels.
+    dm = build(cfg.data)
+    dm.request([task.data_request() for task in tasks.values()])
+    dm.prepare_data()
+    dm.setup("fit")
+    # Training throughput on one real batch, every task's loss (the loader is measured below).
+    train_batch = next(iter(dm.train_dataloader()))
+    targets = {name: task.build_targets(train_batch) for name, task in tasks.items()}
+    if all(v is None for v in targets.values()):
+        raise ValueError("bevmtl-bench model: the training batch carries no task's labels")
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
-    bs = int(cfg.data.batch_size)
-    xb = torch.rand(bs, t, c, *grid.shape)
-    yb = (torch.rand(bs, *grid.shape) < 0.02).long()
-    task = model.tasks["motion"]
+    bs = int(train_batch["bev"].shape[0])
     torch.set_num_threads(2)
+    t0 = time.perf_counter()
     for k in range(train_steps + 1):
         if k == 1:
             t0 = time.perf_counter()
-        out = model({"bev": xb})["motion"]
-        loss = sum(task.loss(out, {"motion": yb}).values())
+        out = model(train_batch)
+        terms = [
+            term
+            for name, task in tasks.items()
+            if targets[name] is not None
+            for term in task.loss(out[name], targets[name]).values()
+        ]
+        loss = torch.stack(terms).sum()
         opt.zero_grad()
         loss.backward()
         opt.step()
     dt = time.perf_counter() - t0
-    print(f"  training (2 threads, batch {bs}): {train_steps * bs / dt:.2f} samples/s")
-    dm = build(cfg.data)
-    dm.prepare_data()
-    dm.setup("fit")
+    print(f"  training (2 threads, batch {bs}): {train_steps * bs / max(dt, 1e-9):.2f} samples/s")
     for workers in (0, 2):
         dm.num_workers = workers
         loader = dm.train_dataloader()
@@ -252,46 +277,94 @@ def bench_export(
             print(f"  {precision:<9s} {1 / med:6.1f} frames/s (median {1e3 * med:.1f} ms per scan)")
 
 
-def bench_multitask(overrides: list[str], repeat: int, threads: int) -> None:
-    """Inference cost of the multi-task model against detection and motion run separately.
+def _single_task_models(
+    model_cfg: Any, batch: dict[str, Any], alone: Any
+) -> dict[str, tuple[Any, str]]:
+    """Per task of ``model_cfg``, the model with that task alone and a note on its backbone.
 
-    All three come from one composed ``experiment=multitask`` (plus ``overrides``): the shared
-    backbone with both heads; the same without the motion task (detection only); and the same
-    motion head without backbone and detection task, so it has its own current-frame encoder
-    (motion only). Prints parameters, GMAC and batch-1 CPU latency of each, and the multi-task
-    model's cost as a fraction of the other two summed.
+    ``model_cfg`` is resolved (interpolations into the backbone's config already filled in).
+    A task alone runs without the backbone where its config builds and runs without one (its
+    own encoders), else with it. ``alone`` (``bench.alone``, resolved, or None) is merged into
+    each single-task model's config first: its ``tasks.<name>`` entries into the model of that
+    task only, its other keys into every one.
+    """
+    import copy
+
+    import torch
+    from omegaconf import OmegaConf, open_dict
+
+    from bevmtl.config import build
+
+    models: dict[str, tuple[Any, str]] = {}
+    for name in model_cfg.tasks:
+        only = copy.deepcopy(model_cfg)
+        with open_dict(only):
+            only.tasks = {name: model_cfg.tasks[name]}
+        if alone:
+            extra = OmegaConf.to_container(alone)
+            assert isinstance(extra, dict)
+            mine = (extra.get("tasks") or {}).get(name)
+            extra = {k: v for k, v in extra.items() if k != "tasks"}
+            if mine:
+                extra["tasks"] = {name: mine}
+            only = OmegaConf.merge(only, extra)
+        note = "no backbone"
+        if only.get("backbone") is not None:
+            bare = copy.deepcopy(only)
+            with open_dict(bare):
+                bare.backbone = None
+            try:
+                torch.manual_seed(0)
+                model = build(bare).eval()
+                with torch.inference_mode():
+                    model(batch)
+                models[name] = (model, "without the backbone")
+                continue
+            except Exception as err:  # the task needs the backbone (its features or widths)
+                cause = err.__cause__ or err
+                why = " ".join(str(cause).split())[:160]
+                note = f"with the backbone (without it: {type(cause).__name__}: {why})"
+        torch.manual_seed(0)
+        models[name] = (build(only).eval(), note)
+    return models
+
+
+def bench_multitask(overrides: list[str], repeat: int, threads: int) -> None:
+    """Inference cost of the multi-task model against each of its tasks run separately.
+
+    Everything comes from one composed ``experiment=multitask`` (plus ``overrides``, e.g.
+    ``task=[detection,motion,bev_semseg]`` with a plugin task on Hydra's search path): the
+    multi-task model, and for each task a model with that task alone. A task alone drops the
+    backbone where it builds and runs without one (e.g. a motion head with its own current-frame
+    encoder), else keeps it (e.g. detection on the backbone's features). The config key
+    ``bench.alone`` (optional) is merged into the single-task models' model config: what a task
+    takes from the backbone in the multi-task model but must be given alone, e.g.
+    ``+bench.alone.tasks.motion.head.encoder_widths=[16,32,64]`` for a motion head whose
+    encoder widths are null (the backbone's). Prints parameters, GMAC and batch-1 CPU latency
+    of each model, and the multi-task model's cost as a fraction of the single-task models'
+    summed.
     """
     import torch
     from hydra import compose, initialize_config_module
-    from omegaconf import OmegaConf, open_dict
+    from omegaconf import OmegaConf
 
     from bevmtl.config import build
     from bevmtl.models.profile import count_macs, count_parameters
 
     with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
         cfg = compose("train", overrides=["paths.output_dir=.", "experiment=multitask", *overrides])
-    head = cfg.tasks.motion.head
-    widths = OmegaConf.to_container(head, resolve=True)
-    assert isinstance(widths, dict)
-    variants = {}
-    for name in ("detection only", "motion only", "multi-task"):
-        v = cfg.copy()
-        with open_dict(v):
-            if name == "detection only":
-                del v.tasks["motion"]
-            elif name == "motion only":
-                del v.tasks["detection"]
-                # the same head, resolved while the backbone still exists, then unshared
-                v.tasks.motion.head.encoder_widths = widths["encoder_widths"]
-                v.backbone = None
-        variants[name] = v
+    # resolved while the backbone is still there: interpolations into it keep their values
+    model_cfg = OmegaConf.create(OmegaConf.to_container(cfg.model, resolve=True))
     grid = build(cfg.data.grid)
     t, c = int(cfg.data.num_frames), len(cfg.data.channels)
     batch = {"bev": torch.rand(1, t, c, *grid.shape)}
-    models = {}
-    for name, v in variants.items():
-        torch.manual_seed(0)
-        models[name] = build(v.model).eval()
+    alone = cfg.get("bench", {}).get("alone") if "bench" in cfg else None
+    if alone is not None:
+        alone = OmegaConf.create(OmegaConf.to_container(alone, resolve=True))
+    singles = _single_task_models(model_cfg, batch, alone)
+    torch.manual_seed(0)
+    models = {f"{name} alone": model for name, (model, _) in singles.items()}
+    models["multi-task"] = build(model_cfg).eval()
     # Round-robin, one call of each model per round: timed one after the other, the later
     # models ran up to 30 % slower (allocator state), which would bias the comparison.
     samples: dict[str, list[float]] = {name: [] for name in models}
@@ -315,15 +388,22 @@ def bench_multitask(overrides: list[str], repeat: int, threads: int) -> None:
         p90 = ordered[min(len(ordered) - 1, int(0.9 * len(ordered)))]
         macs = count_macs(model, (batch,))
         rows[name] = (count_parameters(model), macs, statistics.median(ordered), p90)
+    width = max(16, *(len(name) for name in rows))
     print(f"multi-task inference cost at {grid.shape[0]}x{grid.shape[1]} cells, T={t}, batch 1,")
     print(f"{threads} thread(s), median of {repeat}:")
-    print(f"  {'model':16s} {'parameters':>11s} {'GMAC':>7s} {'latency ms':>11s} {'p90':>7s}")
+    print(f"  {'model':{width}s} {'parameters':>11s} {'GMAC':>7s} {'latency ms':>11s} {'p90':>7s}")
     for name, (params, macs, med, p90) in rows.items():
-        print(f"  {name:16s} {params:11,d} {macs / 1e9:7.3f} {med:11.1f} {p90:7.1f}")
-    det, mot, multi = (rows[k] for k in ("detection only", "motion only", "multi-task"))
+        print(f"  {name:{width}s} {params:11,d} {macs / 1e9:7.3f} {med:11.1f} {p90:7.1f}")
+    for name, (_, note) in singles.items():
+        print(f"  {name} alone: {note}")
+    multi = rows["multi-task"]
+    alone_rows = [rows[f"{name} alone"] for name in singles]
+    macs_sum = sum(r[1] for r in alone_rows)
+    lat_sum = sum(r[2] for r in alone_rows)
     print(
-        f"  multi-task / (detection + motion): {multi[1] / (det[1] + mot[1]):.2f} of the GMAC, "
-        f"{multi[2] / (det[2] + mot[2]):.2f} of the latency"
+        f"  multi-task / sum of single-task ({' + '.join(singles)}): "
+        f"{multi[1] / max(macs_sum, 1):.2f} of the GMAC, "
+        f"{multi[2] / max(lat_sum, 1e-9):.2f} of the latency"
     )
 
 
@@ -345,11 +425,11 @@ def main(argv: list[str] | None = None) -> int:
     model.add_argument("--train-steps", type=int, default=3)
     model.add_argument("--loader-batches", type=int, default=5)
     model.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. experiment=quickstart")
-    multi = sub.add_parser("multitask", help="multi-task model vs the two tasks run separately")
+    multi = sub.add_parser("multitask", help="multi-task model vs each task run separately")
     multi.add_argument("--repeat", type=int, default=20)
     multi.add_argument("--threads", type=int, default=1)
     multi.add_argument("overrides", nargs="*", help="Hydra overrides of experiment=multitask")
-    exp = sub.add_parser("export", help="Table 3: every exported variant's IoU, latency, size")
+    exp = sub.add_parser("export", help="Table 3: every exported variant's metrics, latency, size")
     exp.add_argument("--threads", type=int, default=2, help="CPU threads per inference")
     exp.add_argument("--repeat", type=int, default=30, help="timed calls per variant")
     exp.add_argument("--eval-windows", type=int, default=None, help="validation windows scored")

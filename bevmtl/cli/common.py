@@ -12,11 +12,16 @@ from __future__ import annotations
 import contextlib
 import os
 import sys
+import warnings
 from collections.abc import Iterator
 
 from bevmtl.errors import BEVMTLError
 
 __all__ = ["EXIT_ERROR", "TRACEBACK_ENV", "cli_errors", "error_message"]
+
+# A third-party deprecation notice that Lightning prints on the first batch of every run; it says
+# nothing to a user of these tools and would break the one-line error contract on stderr.
+warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
 
 #: The exit code of a command stopped by a bad input.
 EXIT_ERROR = 2

@@ -5,9 +5,11 @@
 
 The model is rebuilt from the config stored in the checkpoint (``hparams["config"]``; the
 checkpoint loads with ``torch.load(weights_only=True)`` and only allow-listed targets are built,
-``bevmtl.checkpoint``). Predictions go to
-``<predictions_dir>/sequences/NN/predictions/NNNNNN.label`` (9 static / 251 moving per point,
-points outside the grid static), the layout semantic-kitti-api's ``evaluate_mos.py`` reads.
+``bevmtl.checkpoint``); the grid, channels, T and label rule are the checkpoint's too, so only
+``data``/``data.root`` and ``split`` are chosen here. Every task writes its predictions under
+``<predictions_dir>/sequences/NN/`` (``Task.write_predictions``; for motion segmentation
+``predictions/NNNNNN.label``, 9 static / 251 moving per point of the ``.bin``, the layout
+semantic-kitti-api's ``evaluate_mos.py`` reads).
 The metrics table is printed and saved as ``metrics.json`` and ``metrics.md``; ``plots/`` gets the
 moving IoU per sequence and per frame, the confusion matrix and ``per_frame.csv``
 (``bevmtl.report``).
@@ -24,7 +26,13 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from bevmtl.checkpoint import check_data, load_model, names, require_model_type
+from bevmtl.checkpoint import (
+    apply_trained_data,
+    check_data,
+    load_model,
+    names,
+    require_model_type,
+)
 from bevmtl.cli.common import cli_errors
 from bevmtl.config import build, register_resolvers
 from bevmtl.errors import ConfigError
@@ -47,20 +55,14 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     from bevmtl.models.multitask import MultiTaskModel
     from bevmtl.training import BEVMTLModule
 
-    datamodule = build(cfg.data)
     where = f"ckpt_path={cfg.ckpt_path}"
     model, ckpt_cfg = load_model(cfg.ckpt_path, trusted=names(cfg.get("trusted_targets")))
     require_model_type(model, MultiTaskModel, where)
     assert isinstance(model, MultiTaskModel)
+    apply_trained_data(cfg.data, ckpt_cfg, where)  # grid, channels, T: the checkpoint's
+    datamodule = build(cfg.data)
     check_data(ckpt_cfg, datamodule, where)
-    detection = (ckpt_cfg.get("tasks") or {}).get("detection")
-    if detection and getattr(datamodule, "box_spec", False) is None:
-        # the eval config has no tasks: take the detection classes from the checkpoint
-        from bevmtl.data.datamodule import BoxSpec
-
-        datamodule.box_spec = BoxSpec(
-            tuple(detection["classes"]), datamodule.box_source, datamodule.min_box_points
-        )
+    datamodule.request([task.data_request() for _, task in model.named_tasks()])
     module = BEVMTLModule(model, optimizer=torch.optim.SGD, run_config=ckpt_cfg)
     split = cfg.split
     if split not in datamodule.splits:
@@ -77,15 +79,17 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     results = trainer.test(module, datamodule=datamodule, verbose=False)
     metrics = {k.replace("test/", f"{split}/", 1): float(v) for k, v in results[0].items()}
     root = Path(cfg.predictions_dir) if cfg.write_predictions else None
-    n, stats = _write_predictions(module, datamodule, root)
+    n, reports = _write_predictions(module, datamodule, root)
     if root is not None:
         log.info("wrote %d prediction files under %s", n, root)
     out = Path(cfg.paths.output_dir)
-    if len(stats):
-        for path in write_report(stats, out / "plots"):
-            log.info("wrote %s", path)
-    else:
-        log.info("split %s has no labelled motion frames: no plots written", split)
+    for name, stats in reports.items():
+        if len(stats):
+            folder = out / "plots" if len(reports) == 1 else out / "plots" / name
+            for path in write_report(stats, folder):
+                log.info("wrote %s", path)
+    if not any(len(stats) for stats in reports.values()):
+        log.info("split %s has no frames with per-frame statistics: no plots written", split)
     table = _table(metrics)
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2))
     atomic_write_text(out / "metrics.md", table + "\n")
@@ -97,42 +101,41 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
 
 def _write_predictions(
     module: Any, datamodule: Any, root: Path | None
-) -> tuple[int, FrameStatsAccumulator]:
-    """Run the model over the test split: per-frame BEV statistics of every labelled window,
-    and, when ``root`` is given, one official ``.label`` file per window.
+) -> tuple[int, dict[str, FrameStatsAccumulator]]:
+    """Run the model over the test split; every task decodes each window (``Task.decode``),
+    adds it to the per-frame report where it gives one (``Task.report_masks``) and, when
+    ``root`` is given, writes its prediction files (``Task.point_outputs`` on the points of the
+    ``.bin``, then ``Task.write_predictions``).
 
-    Returns ``(number of .label files written, statistics)``.
+    Per-point outputs cover every point of the file (``raw_point_cells``): points the reader
+    dropped as non-finite get the cell index -1, like points outside the grid.
+
+    Returns ``(number of files written, task name -> per-frame statistics)``.
     """
-    from bevmtl.data.semantickitti import write_predictions
-    from bevmtl.tasks.motion import points_from_cells
+    from bevmtl.data.datamodule import raw_point_cells
+    from bevmtl.tasks.base import one_sample
 
-    stats = FrameStatsAccumulator()
-    task = dict(module.model.tasks).get("motion")
-    if task is None:
-        return 0, stats
+    reports: dict[str, FrameStatsAccumulator] = {}
+    tasks = list(module.model.named_tasks())
     module.eval()
     n = 0
     with torch.inference_mode():
         for batch in datamodule.test_dataloader():
-            moving = task.decode(module.model(batch)["motion"])["moving"]
-            labels = batch.get("motion")
-            has = batch.get("has_motion")
-            for b, meta in enumerate(batch["meta"]):
-                if labels is not None and (has is None or bool(has[b])):
-                    stats.add(meta["sequence"], meta["frame"], moving[b], labels[b])
-                if root is None:
-                    continue
-                flags = points_from_cells(moving[b], batch["point_cells"][b])
-                path = (
-                    root
-                    / "sequences"
-                    / meta["sequence"]
-                    / "predictions"
-                    / f"{meta['frame']:06d}.label"
-                )
-                write_predictions(path, flags.cpu().numpy())
-                n += 1
-    return n, stats
+            outputs = module.model(batch)
+            for name, task in tasks:
+                decoded = task.decode(outputs[name])
+                for b, meta in enumerate(batch["meta"]):
+                    one = one_sample(decoded, b)
+                    masks = task.report_masks(one, batch, b)
+                    if masks is not None:
+                        acc = reports.setdefault(name, FrameStatsAccumulator())
+                        acc.add(meta["sequence"], meta["frame"], *masks)
+                    if root is None:
+                        continue
+                    cells = raw_point_cells(batch["point_cells"][b], meta)
+                    points = task.point_outputs(one, cells)
+                    n += len(task.write_predictions(one, points, meta, root))
+    return n, reports
 
 
 def _table(metrics: dict[str, float]) -> str:

@@ -3,11 +3,11 @@
     bevmtl-export ckpt_path=outputs/train/<run>/checkpoints/best-epoch011.ckpt
     bevmtl-export ckpt_path=... export=jetson_orin out_dir=outputs/export/orin
     bevmtl-export ckpt_path=... export=cpu options.calibration_windows=128
-    bevmtl-export ckpt_path=outputs/main/checkpoints/last.ckpt \\
-        data.grid.x_range=[0,25.6] data.grid.y_range=[-9.6,9.6] data.grid.resolution=0.2
+    bevmtl-export ckpt_path=outputs/main/checkpoints/last.ckpt data=semantickitti data.root=/data
 
-The model is rebuilt from the checkpoint's stored config; the data config is composed as for
-training and must match the checkpoint's grid, channels and T (``CheckpointError`` otherwise).
+The model is rebuilt from the checkpoint's stored config (allow-listed targets only,
+``bevmtl.checkpoint``); the data config is composed as for training, with the grid, channels,
+T and label rule taken from the checkpoint (choose only ``data.root`` and the splits).
 Writes into ``out_dir``: ``model_fp32.onnx`` (+ ``model_fp16.onnx``, ``model_int8.onnx``,
 ``model_int8_cpu.onnx`` as the target asks), ``build_engine.sh`` for a Jetson target, TensorRT
 ``.plan`` files where TensorRT and a CUDA GPU are present, ``evaluation.md``/``.json`` (every
@@ -33,8 +33,11 @@ __all__ = ["main", "run_export"]
 
 def run_export(cfg: DictConfig) -> Any:
     """Run the export described by ``cfg`` (``conf/export.yaml``); returns the ``ExportResult``."""
+    from bevmtl.checkpoint import apply_trained_data, read_checkpoint, stored_config
     from bevmtl.export.pipeline import export_checkpoint
 
+    stored = stored_config(read_checkpoint(cfg.ckpt_path), cfg.ckpt_path)
+    apply_trained_data(cfg.data, stored, f"ckpt_path={cfg.ckpt_path}")  # the checkpoint's grid
     datamodule = build(cfg.data)
     target = build(cfg.export)
     options = build(cfg.options)

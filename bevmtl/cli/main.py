@@ -1,12 +1,12 @@
 """The main job (``python3 dev.py run``): train and evaluate LiMoSeg on the synthetic default.
 
-1. generates the synthetic default under ``data/synthetic`` if it is absent (3 sequences of 60
-   scans: 00 and 01 train, 02 validation);
+1. generates the synthetic default under ``data/synthetic`` if it is absent (20 sequences of
+   24 scans: 00-15 train, 16-19 validation);
 2. trains LiMoSeg with ``experiment=quickstart`` (``bevmtl-train``; sized for a 2-core CPU);
 3. evaluates the best checkpoint on the validation sequence (``bevmtl-eval``: metrics table,
    official ``.label`` predictions);
 4. writes BEV pictures of validation windows: frames t, t-1, t-2 as red, green, blue (paper
-   Fig. 1), the ground-truth motion mask and the predicted one.
+   Fig. 1), then each task's panels (ground truth, prediction, errors).
 
 Everything goes to ``outputs/main/`` (checkpoints, TensorBoard and CSV logs, ``metrics.md``,
 ``predictions/``, ``bev_*.png``). Extra arguments are Hydra overrides for training, e.g.
@@ -30,7 +30,7 @@ from omegaconf import DictConfig
 
 from bevmtl.cli.common import cli_errors
 from bevmtl.config import register_resolvers
-from bevmtl.viz import frames_rgb, mask_rgb, save_png, upscale
+from bevmtl.viz import frames_rgb, save_png, upscale
 
 log = logging.getLogger("bevmtl.main")
 
@@ -43,22 +43,41 @@ def _compose(name: str, overrides: list[str]) -> DictConfig:
         return compose(name, overrides=overrides)
 
 
-def _pictures(model: torch.nn.Module, dataset: Any, out: Path, count: int) -> list[Path]:
-    """Fig.-1-style pictures of the validation windows with the most moving cells."""
+def _pictures(model: Any, dataset: Any, out: Path, count: int) -> list[Path]:
+    """Fig.-1-style pictures of the ``count`` validation windows with the most labelled positive
+    cells (``Task.report_masks``): frames t, t-1, t-2 as red, green, blue, then every task's
+    panels (``Task.draw``: ground truth and prediction)."""
+    from bevmtl.data.datamodule import collate_windows
+    from bevmtl.tasks.base import one_sample
+
     model.eval()
-    moving = [int((dataset[i]["motion"] == 1).sum()) for i in range(len(dataset))]
-    written = []
-    for i in sorted(np.argsort(moving)[::-1][:count].tolist()):
-        sample = dataset[i]
+    tasks = list(model.named_tasks())
+
+    def decoded(sample: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+        batch = collate_windows([sample])
         with torch.inference_mode():
-            logits = model({"bev": sample["bev"][None]})["motion"]["logits"][0]
-        pred = logits.argmax(0).numpy().astype(np.uint8)
-        truth = sample["motion"].numpy().astype(np.uint8)
-        pred[truth == 255] = 255  # draw predictions only where there is something to predict
-        panels = [frames_rgb(sample["bev"].numpy()), mask_rgb(truth), mask_rgb(pred)]
+            outputs = model(batch)
+        return batch, {name: one_sample(task.decode(outputs[name]), 0) for name, task in tasks}
+
+    def positives(i: int) -> int:
+        batch, dec = decoded(dataset[i])
+        total = 0
+        for name, task in tasks:
+            masks = task.report_masks(dec[name], batch, 0)
+            total += int((masks[1] == 1).sum()) if masks is not None else 0
+        return total
+
+    scores = [positives(i) for i in range(len(dataset))]
+    written = []
+    for i in sorted(np.argsort(scores)[::-1][:count].tolist()):
+        sample = dataset[i]
+        _, dec = decoded(sample)
+        panels = [frames_rgb(sample["bev"].numpy())]
+        for name, task in tasks:
+            panels += [image for _, image in task.draw(dec[name], sample).panels]
         panels = [upscale(p) for p in panels]
         gap = np.full((panels[0].shape[0], 8, 3), 255, dtype=np.uint8)
-        image = np.concatenate([panels[0], gap, panels[1], gap, panels[2]], axis=1)
+        image = np.concatenate([x for p in panels for x in (p, gap)][:-1], axis=1)
         meta = sample["meta"]
         written.append(save_png(out / f"bev_{meta['sequence']}_{meta['frame']:06d}.png", image))
     return written
@@ -77,16 +96,12 @@ def run(out: Path, overrides: list[str], pictures: int = 3) -> dict[str, Any]:
     if not best:
         raise RuntimeError("training wrote no checkpoint")
     data_overrides = [o for o in overrides if o.split("=")[0].lstrip("+~").startswith(DATA_KEYS)]
-    grid = train_cfg.data.grid
-    eval_cfg = _compose(
+    eval_cfg = _compose(  # the grid, channels and T come from the checkpoint
         "eval",
         [
             f"ckpt_path={best}",
             f"paths.output_dir={out}",
             "split=" + str(train_cfg.data.val_split),
-            f"data.grid.x_range=[{grid.x_range[0]},{grid.x_range[1]}]",
-            f"data.grid.y_range=[{grid.y_range[0]},{grid.y_range[1]}]",
-            f"data.grid.resolution={grid.resolution}",
             *data_overrides,
         ],
     )

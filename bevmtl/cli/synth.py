@@ -6,7 +6,9 @@ Example::
     bevmtl-synth /tmp/tiny --frames 5 --set num_azimuth=512 --set quiet_length=2
 
 Writes ``ROOT/sequences/NN/{velodyne,labels,boxes}/``, ``poses.txt``, ``calib.txt`` per sequence
-and ``ROOT/synth_config.json`` (see ``bevmtl.data.synth``).
+and ``ROOT/synth_config.json`` (see ``bevmtl.data.synth``). Quiet stretches are shortened to at
+most half of a short sequence (``SynthConfig.quiet_frames``). Without ``--overwrite``, sequence
+folders that already exist are an error (exit 2) reported before anything is written.
 """
 
 from __future__ import annotations
@@ -14,10 +16,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from pathlib import Path
 from typing import Any
 
 from bevmtl.cli.common import cli_errors
 from bevmtl.data.synth import SynthConfig, SynthSequenceInfo, generate_dataset
+from bevmtl.errors import BEVMTLError
 
 __all__ = ["build_parser", "main"]
 
@@ -106,13 +110,26 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(args)
     except ValueError as err:
         parser.error(str(err))
+    if not args.overwrite:  # all at once, before the first sequence is written
+        seqs = Path(args.root) / "sequences"
+        taken = [f"{k:02d}" for k in range(cfg.num_sequences) if (seqs / f"{k:02d}").exists()]
+        if taken:
+            raise BEVMTLError(
+                f"{seqs}: sequences {', '.join(taken)} already exist (pass --overwrite to "
+                "replace them)"
+            )
+    if not args.no_progress and cfg.quiet_frames < cfg.quiet_length and cfg.quiet_stretches:
+        print(
+            f"quiet stretches shortened to {cfg.quiet_frames} frames (at most half of "
+            f"{cfg.num_frames} scans)",
+            flush=True,
+        )
     try:
         infos = generate_dataset(
             args.root, cfg, overwrite=args.overwrite, progress=None if args.no_progress else _report
         )
-    except FileExistsError as err:
-        print(f"bevmtl-synth: error: {err}", file=sys.stderr)
-        return 1
+    except FileExistsError as err:  # a folder created meanwhile: a one-line error, exit 2
+        raise BEVMTLError(f"{err} (pass --overwrite to replace it)") from err
     if not args.no_progress:
         n = len(infos)
         print(f"wrote {n} sequence{'s' if n != 1 else ''} to {args.root}")

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -41,9 +43,52 @@ def build_system(cfg: DictConfig) -> tuple[Any, Any]:
     """``(datamodule, lightning_module)`` from a composed config (no trainer)."""
     datamodule = build(cfg.data)
     model = build(cfg.model)
+    # the data module provides what the tasks ask for (boxes of their classes, extra fields)
+    datamodule.request([task.data_request() for _, task in model.named_tasks()])
     # Built as a partial: Hydra would otherwise try to instantiate the (plain) run config too.
     module = build(cfg.module, _partial_=True)(model=model, run_config=to_plain(cfg))
     return datamodule, module
+
+
+def _resume_path(cfg: DictConfig, module: Any, scratch: Path) -> str | None:
+    """The checkpoint to resume from (``ckpt_path``), checked before Lightning sees it.
+
+    A URL is refused unless ``ckpt_allow_url=true``; then it is downloaded into ``scratch`` and
+    treated as a local file: read with ``weights_only=True``, and its weights must fit the
+    configured model (one line naming the first tensor that does not). Lightning's own
+    ``last``/``best``/``hpc`` pass.
+    """
+    from bevmtl.checkpoint import CheckpointError, check_state_dict, is_url, read_checkpoint
+
+    path = cfg.get("ckpt_path")
+    if path is None:
+        return None
+    path = str(path)
+    if path in ("last", "best", "hpc", "registry"):
+        return path
+    where = f"ckpt_path={path}"
+    if is_url(path):
+        if not cfg.get("ckpt_allow_url", False):
+            raise CheckpointError(
+                f"{where}: resuming from a URL needs ckpt_allow_url=true (it is downloaded and "
+                "read with weights_only=True)"
+            )
+        from torch.hub import download_url_to_file
+
+        local = scratch / "resume.ckpt"
+        try:
+            download_url_to_file(path, str(local), progress=False)
+        except Exception as err:  # urllib raises several types
+            raise CheckpointError(f"{where}: download failed ({err})") from err
+        ckpt = read_checkpoint(local)
+        path = str(local)
+    else:
+        ckpt = read_checkpoint(path)
+    check_state_dict(module.model, ckpt["state_dict"], where, prefix="model.")
+    for key in ("optimizer_states", "loops"):
+        if key not in ckpt:
+            raise CheckpointError(f"{where}: no {key!r} in it: not a training checkpoint to resume")
+    return path
 
 
 def train(cfg: DictConfig) -> dict[str, Any]:
@@ -52,13 +97,29 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
     pl.seed_everything(cfg.seed, workers=True)
     datamodule, module = build_system(cfg)
+    scratch = Path(tempfile.mkdtemp(prefix="bevmtl-resume-"))
+    try:
+        return _fit(cfg, datamodule, module, _resume_path(cfg, module, scratch))
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _fit(cfg: DictConfig, datamodule: Any, module: Any, resume: str | None) -> dict[str, Any]:
+    import pytorch_lightning as pl
+
+    from bevmtl.training import AtomicCheckpointIO
+
     loggers = _instantiate_all(cfg.get("logger"))
     callbacks = _instantiate_all(cfg.get("callbacks"))
     if not loggers:  # nothing to report learning rates to
         callbacks = [c for c in callbacks if not isinstance(c, pl.callbacks.LearningRateMonitor)]
-    trainer = build(cfg.trainer, callbacks=callbacks, logger=loggers or False)
+    if OmegaConf.select(cfg, "trainer.enable_progress_bar") is False:
+        # Lightning refuses a progress-bar callback when the bar is switched off
+        callbacks = [c for c in callbacks if not isinstance(c, pl.callbacks.ProgressBar)]
+    plugins = [AtomicCheckpointIO()] if OmegaConf.select(cfg, "trainer.plugins") is None else None
+    trainer = build(cfg.trainer, callbacks=callbacks, logger=loggers or False, plugins=plugins)
     start = time.perf_counter()
-    trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.get("ckpt_path"))
+    trainer.fit(module, datamodule=datamodule, ckpt_path=resume, weights_only=True)
     metrics: dict[str, Any] = {k: float(v) for k, v in trainer.callback_metrics.items()}
     metrics["time/fit_s"] = time.perf_counter() - start
     metrics["model/parameters"] = sum(p.numel() for p in module.model.parameters())

@@ -1,11 +1,16 @@
 """``bevmtl-viz``: BEV pictures of windows like the paper's Fig. 1 and Fig. 3.
 
-For each window: ``fig1_<seq>_<frame>.png`` (frames t, t-1, t-2 as red, green, blue; the
-ground-truth mask; with ``ckpt_path``, the predicted mask and the error overlay: true positives
-green, false positives red, false negatives blue) and ``fig3_<seq>_<frame>.png`` (the residual
-of frame t with each past frame: static overlap bright, moving objects dark). Forward is up and
-the axes are metric; ground-truth boxes are outlined where the data has them (synthetic
-``boxes/``). ``animate=true`` adds ``sequence_<seq>.gif``. ``augmented=true`` with an
+For each window: ``fig1_<seq>_<frame>.png`` (frames t, t-1, t-2 as red, green, blue, then with
+``ckpt_path`` every task's panels and boxes, as each task draws them through the Task contract,
+``Task.draw``: for motion segmentation the ground-truth and predicted masks and the error
+overlay, true positives green, false positives red, false negatives blue; for detection the
+predicted boxes; titles prefixed with the task name when the model has several tasks) and
+``fig3_<seq>_<frame>.png`` (the residual of frame t with each past frame: static overlap
+bright, moving objects dark). Forward is up and the axes are metric; ground-truth boxes are
+outlined where the data has them (synthetic ``boxes/``). Without ``ckpt_path`` there are no
+tasks to draw: ``fig1`` shows the frames and every 0/1/255 cell label map the samples carry
+(``bevmtl.viz.mask_rgb``), with the boxes. ``animate=true`` adds ``sequence_<seq>.gif`` (the
+same tiles, boxes outlined). ``augmented=true`` with an
 augmentation (``augment=cutpaste``) adds ``augment_<seq>_<frame>.png``: the window before and
 after it (frames, ground truth and boxes), drawn with the seed ``(seed, window)``, the draw the
 frame filter uses for that window.
@@ -26,7 +31,8 @@ from bevmtl.cli.common import cli_errors
 from bevmtl.config import build, register_resolvers
 from bevmtl.fileio import atomic_path
 from bevmtl.models.multitask import MultiTaskModel
-from bevmtl.viz import error_rgb, frames_rgb, mask_rgb, render_panels, residual_gray, upscale
+from bevmtl.pictures import combine, decode_sample, draw_tasks, outline_boxes
+from bevmtl.viz import MASK_COLOURS, frames_rgb, mask_rgb, render_panels, residual_gray, upscale
 
 log = logging.getLogger("bevmtl.viz")
 
@@ -43,27 +49,7 @@ def _model(cfg: DictConfig, datamodule: Any) -> MultiTaskModel | None:
     require_model_type(model, MultiTaskModel, where)
     check_data(config, datamodule, where)
     assert isinstance(model, MultiTaskModel)
-    return model
-
-
-def _predict(model: MultiTaskModel | None, bev: torch.Tensor) -> np.ndarray | None:
-    """``(H, W) bool`` predicted moving mask of one window ``(T, C, H, W)``, or None."""
-    if model is None or "motion" not in model.tasks:
-        return None
-    with torch.inference_mode():
-        logits = model({"bev": bev[None]})["motion"]["logits"][0]
-    return logits.argmax(0).numpy().astype(bool)
-
-
-def _predicted_boxes(model: MultiTaskModel | None, bev: torch.Tensor) -> dict[str, np.ndarray]:
-    """``{"predicted": (K, 7)}`` boxes of the detection task above its score threshold, or {}."""
-    if model is None or "detection" not in model.tasks:
-        return {}
-    task = model.tasks["detection"]
-    with torch.inference_mode():
-        out = model({"bev": bev[None]})["detection"]
-        found = task.as_lists(task.decode(out))[0]  # type: ignore[operator]
-    return {"predicted": found["boxes"].numpy().astype(np.float64)}
+    return model.eval()
 
 
 def _boxes(dataset: Any, sample: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -74,20 +60,33 @@ def _boxes(dataset: Any, sample: dict[str, Any]) -> dict[str, np.ndarray]:
     return {"ground truth": found.boxes} if found is not None else {}
 
 
-def _panels(sample: dict[str, Any], pred: np.ndarray | None) -> list[tuple[str, np.ndarray]]:
+def _label_maps(sample: dict[str, Any], grid: Any) -> list[tuple[str, np.ndarray]]:
+    """Panels of the sample's cell label maps: ``(H, W)`` integer arrays on the grid whose
+    values ``bevmtl.viz.mask_rgb`` draws (0, 1, 255), titled by their key."""
+    panels = []
+    for key, value in sample.items():
+        if not isinstance(value, torch.Tensor) or tuple(value.shape) != tuple(grid.shape):
+            continue
+        if value.is_floating_point() or value.dtype == torch.bool:
+            continue
+        arr = value.numpy()
+        if np.isin(arr, list(MASK_COLOURS)).all():
+            panels.append((f"labels: {key}", mask_rgb(arr.astype(np.uint8))))
+    return panels
+
+
+def _figure(
+    model: MultiTaskModel | None, dataset: Any, sample: dict[str, Any], grid: Any
+) -> tuple[list[tuple[str, np.ndarray]], dict[str, np.ndarray]]:
+    """Fig. 1 of one window: ``(panels, boxes)``. The frames, then every task's panels with
+    its prediction (without a model: the sample's label maps); boxes of every task's drawing
+    and the sequence's ground truth."""
     bev = sample["bev"].numpy()
     panels = [(f"frames t, t-1, t-2 (T={bev.shape[0]})", frames_rgb(bev))]
-    truth = sample["motion"].numpy().astype(np.uint8) if "motion" in sample else None
-    if truth is not None:
-        panels.append(("ground truth", mask_rgb(truth)))
-    if pred is not None:
-        shown = pred.astype(np.uint8)
-        if truth is not None:
-            shown[truth == 255] = 255  # nothing to predict where the scan has no point
-        panels.append(("prediction", mask_rgb(shown)))
-        if truth is not None:
-            panels.append(("errors: TP green, FP red, FN blue", error_rgb(pred, truth)))
-    return panels
+    if model is None:
+        return panels + _label_maps(sample, grid), _boxes(dataset, sample)
+    task_panels, boxes = combine(draw_tasks(model, sample, decode_sample(model, sample)))
+    return panels + task_panels, {**boxes, **_boxes(dataset, sample)}
 
 
 def render(cfg: DictConfig) -> list[Path]:
@@ -95,9 +94,11 @@ def render(cfg: DictConfig) -> list[Path]:
     from bevmtl.models.residual import ResidualLayer
 
     datamodule = build(cfg.data)
+    model = _model(cfg, datamodule)
+    if model is not None:  # the samples carry what the tasks draw (boxes of their classes, ...)
+        datamodule.request([task.data_request() for _, task in model.named_tasks()])
     datamodule.prepare_data()
     dataset = datamodule.dataset(cfg.split)
-    model = _model(cfg, datamodule)
     out = Path(cfg.out_dir)
     residual = ResidualLayer(mode=cfg.residual)
     written = []
@@ -107,11 +108,10 @@ def render(cfg: DictConfig) -> list[Path]:
         sample = dataset[int(k)]
         meta = sample["meta"]
         tag = f"{meta['sequence']}_{meta['frame']:06d}"
-        pred = _predict(model, sample["bev"])
-        boxes = {**_boxes(dataset, sample), **_predicted_boxes(model, sample["bev"])}
+        panels, boxes = _figure(model, dataset, sample, datamodule.grid)
         written.append(
             render_panels(
-                _panels(sample, pred),
+                panels,
                 datamodule.grid,
                 out / f"fig1_{tag}.png",
                 boxes,
@@ -128,7 +128,7 @@ def render(cfg: DictConfig) -> list[Path]:
     if cfg.get("augmented"):
         written.extend(_augmented(cfg, datamodule, dataset, out))
     if cfg.animate:
-        written.append(_animate(cfg, dataset, model, out))
+        written.append(_animate(cfg, dataset, model, datamodule.grid, out))
     for p in written:
         log.info("wrote %s", p)
     return written
@@ -172,8 +172,11 @@ def _augmented(cfg: DictConfig, datamodule: Any, dataset: Any, out: Path) -> lis
     return written
 
 
-def _animate(cfg: DictConfig, dataset: Any, model: MultiTaskModel | None, out: Path) -> Path:
-    """An animated GIF of one sequence: frames (and prediction) side by side, forward up."""
+def _animate(
+    cfg: DictConfig, dataset: Any, model: MultiTaskModel | None, grid: Any, out: Path
+) -> Path:
+    """An animated GIF of one sequence: the tiles of ``fig1`` side by side (frames, then every
+    task's panels, or the label maps without a model), boxes outlined, forward up."""
     from PIL import Image
 
     first = dataset.index.items[dataset.items[int(cfg.windows[0])]][0] if cfg.windows else None
@@ -184,12 +187,8 @@ def _animate(cfg: DictConfig, dataset: Any, model: MultiTaskModel | None, out: P
     images = []
     for i in positions[: int(cfg.max_animation_frames)]:
         sample = dataset[i]
-        tiles = [frames_rgb(sample["bev"].numpy())]
-        pred = _predict(model, sample["bev"])
-        if pred is not None:
-            tiles.append(mask_rgb(pred.astype(np.uint8)))
-        elif "motion" in sample:
-            tiles.append(mask_rgb(sample["motion"].numpy().astype(np.uint8)))
+        panels, boxes = _figure(model, dataset, sample, grid)
+        tiles = [outline_boxes(image, boxes, grid) for _, image in panels]
         images.append(Image.fromarray(np.concatenate([upscale(t) for t in tiles], axis=1)))
     path = out / f"sequence_{name}.gif"
     with atomic_path(path, suffix=".gif") as tmp:

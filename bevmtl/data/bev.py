@@ -5,7 +5,7 @@ The same ``BEVEncoder`` serves training, evaluation and deployment, so that what
 sees cannot drift from what it was trained on. Everything here is in the LiDAR frame of the scan
 being encoded (x forward, y left, z up, metres) on the grid of ``bevmtl.geometry.BEVGrid``.
 
-Channels (each normalised to [0, 1]; empty cells are 0):
+Channels (each normalised to [0, 1], always finite; empty cells are 0):
 
 * ``max_height``: ``(z_max_cell - z_min) / (z_max - z_min)`` over the grid's z window.
 * ``max_intensity``: highest remission in the cell, clipped to [0, 1] (KITTI remission range).
@@ -21,6 +21,11 @@ Channels (each normalised to [0, 1]; empty cells are 0):
 Cell labels (``(H, W) uint8``): 0 static, 1 moving, 255 ignore = no labelled point in the cell
 (empty, or only unlabeled/outlier points). ``label_rule="any"`` marks a cell moving if any of its
 labelled points is moving; ``"majority"`` if more than half of them are.
+
+Non-finite input: a point with NaN or inf in x, y, z or remission is dropped by the encoder itself
+(it falls in no cell, its ``cells`` entry is -1, so it reads back as static) and counted in
+``EncodedScan.dropped`` / ``EncodedWindow.dropped``; finite points far outside the grid (even
+near the float limits) are simply outside. No channel can hold NaN or inf.
 """
 
 from __future__ import annotations
@@ -35,7 +40,8 @@ import numpy.typing as npt
 
 from bevmtl.data.labels import IGNORE, MOVING, STATIC, MotionLabelMap
 from bevmtl.data.motion import relative_transform
-from bevmtl.data.semantickitti import Window
+from bevmtl.data.semantickitti import DataError, Window
+from bevmtl.errors import ConfigError
 from bevmtl.geometry import BEVGrid
 
 __all__ = [
@@ -86,12 +92,15 @@ class EncodedScan:
         sel: ``(M,) int64`` indices of the input points that fall inside the grid (ascending).
         cell: ``(M,) int64`` flat cell index ``row * W + col`` of those points.
         num_points: ``N``, the number of input points.
+        dropped: how many input points had a NaN or inf (x, y, z or remission) and were left
+            out (they are outside: ``cells`` -1).
     """
 
     bev: npt.NDArray[np.float32]
     sel: npt.NDArray[np.int64]
     cell: npt.NDArray[np.int64]
     num_points: int
+    dropped: int = 0
 
     @property
     def cells(self) -> npt.NDArray[np.int64]:
@@ -120,6 +129,8 @@ class EncodedWindow:
         cells: ``(N_t,) int64`` cell index of each point of frame t (``-1`` outside).
         point_motion: ``(N_t,) uint8`` per-point motion class of frame t (0/1/255), or ``None``.
         padded: ``(T,) bool`` which past frames repeat the earliest scan (sequence start).
+        dropped: non-finite points of frame t left out by the encoder (``EncodedScan.dropped``;
+            0 for frames read with ``SemanticKITTISequence``, which drops them first).
     """
 
     bev: npt.NDArray[np.float32]
@@ -127,6 +138,7 @@ class EncodedWindow:
     cells: npt.NDArray[np.int64]
     point_motion: npt.NDArray[np.uint8] | None
     padded: tuple[bool, ...]
+    dropped: int = 0
 
 
 @dataclass(frozen=True)
@@ -149,17 +161,23 @@ class BEVEncoder:
         chans = tuple(self.channels)
         unknown = [c for c in chans if c not in CHANNELS]
         if unknown or not chans:
-            raise ValueError(
+            raise ConfigError(
                 f"BEVEncoder.channels: unknown {unknown or 'empty list'}; known {CHANNELS}"
             )
         if len(set(chans)) != len(chans):
-            raise ValueError(f"BEVEncoder.channels: duplicates in {chans}")
+            raise ConfigError(f"BEVEncoder.channels: duplicates in {chans}")
         if self.label_rule not in ("any", "majority"):
-            raise ValueError(
+            raise ConfigError(
                 f"BEVEncoder.label_rule must be 'any' or 'majority', got {self.label_rule!r}"
             )
-        if not self.density_norm > 1:
-            raise ValueError(f"BEVEncoder.density_norm must be > 1, got {self.density_norm}")
+        try:
+            norm = float(self.density_norm)
+        except (TypeError, ValueError):
+            norm = math.nan
+        if not 1 < norm < math.inf:
+            raise ConfigError(
+                f"BEVEncoder.density_norm must be a finite number > 1, got {self.density_norm!r}"
+            )
         object.__setattr__(self, "channels", chans)
 
     @property
@@ -174,8 +192,10 @@ class BEVEncoder:
     # ------------------------------------------------------------------ points -> cells
 
     def cell_index(self, points: npt.NDArray[np.floating]) -> npt.NDArray[np.int64]:
-        """``(N,) int64`` flat cell index of each point ``(N, >=3)``, ``-1`` outside the grid."""
-        return self.grid.linear_index(points)
+        """``(N,) int64`` flat cell index of each point ``(N, >=3)`` x, y, z [m] (LiDAR frame),
+        ``-1`` outside the grid or where x, y or z is NaN/inf."""
+        with np.errstate(over="ignore", invalid="ignore"):  # huge values: outside, no warning
+            return self.grid.linear_index(points)
 
     def encode(
         self,
@@ -208,9 +228,9 @@ class BEVEncoder:
         """``encode`` into ``out (C, H, W)``, which must be all zeros."""
         pts = np.asarray(points)
         if pts.ndim != 2 or pts.shape[1] < 4:
-            raise ValueError(f"points must have shape (N, 4) (x, y, z, remission), got {pts.shape}")
+            raise DataError(f"points must have shape (N, 4) (x, y, z, remission), got {pts.shape}")
         if self.needs_semantics and (semantic is None or len(semantic) != len(pts)):
-            raise ValueError(
+            raise DataError(
                 f"BEVEncoder.channels {list(self.channels)} include semantic channels, which need "
                 "the scan's semantic labels (a labels/ folder); "
                 + (
@@ -219,7 +239,17 @@ class BEVEncoder:
                     else f"got {len(semantic)} for {len(pts)} points"
                 )
             )
-        sel, idx, z = self.grid.locate(pts, transform)
+        # One pass over the whole array (0.1 ms for 120k points); the per-row mask only for the
+        # rare scan with non-finite values.
+        finite: npt.NDArray[np.bool_] | None = None
+        if not np.isfinite(pts[:, :4]).all():
+            finite = np.asarray(np.isfinite(pts[:, :4]).all(axis=1), dtype=bool)
+        dropped = 0 if finite is None else int(len(pts) - np.count_nonzero(finite))
+        with np.errstate(over="ignore", invalid="ignore"):  # huge values overflow: outside
+            sel, idx, z = self.grid.locate(pts, transform)
+        if finite is not None:  # NaN/inf x, y, z are outside already; a bad remission is not
+            ok = finite[sel]
+            sel, idx, z = sel[ok], idx[ok], z[ok]
         n_cells = self.grid.num_cells
         z0, z1 = self.grid.z_range
         flat = out.reshape(self.num_channels, n_cells)
@@ -239,6 +269,7 @@ class BEVEncoder:
             height = z.astype(f32)
             height -= f32(z0)
             height *= f32(1.0 / (z1 - z0))
+            np.clip(height, f32(0.0), f32(1.0), out=height)  # float32 rounding at z_max
         if any(c.endswith("intensity") for c in self.channels):
             intensity = np.clip(pts[sel, 3], 0.0, 1.0).astype(f32)
 
@@ -268,7 +299,7 @@ class BEVEncoder:
             elif name in _GROUP_TABLES:
                 assert semantic is not None
                 row[idx[_GROUP_TABLES[name][semantic[sel]]]] = 1.0
-        return EncodedScan(out, sel, idx, len(pts))
+        return EncodedScan(out, sel, idx, len(pts), dropped)
 
     # ------------------------------------------------------------------ labels -> cells
 
@@ -344,7 +375,9 @@ class BEVEncoder:
         if sem is not None:
             point_motion = (label_map or _DEFAULT_MAP).motion(sem)
             motion = self._cell_labels(current.cell, point_motion[current.sel])
-        return EncodedWindow(bev, motion, current.cells, point_motion, window.padded)
+        return EncodedWindow(
+            bev, motion, current.cells, point_motion, window.padded, current.dropped
+        )
 
 
 def _zeroed(out: npt.NDArray[np.float32] | None, shape: tuple[int, ...]) -> npt.NDArray[np.float32]:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from bevmtl.errors import BEVMTLError
 from bevmtl.fileio import atomic_write_text
 
 __all__ = ["BOX_CLASSES", "Boxes", "read_boxes", "write_boxes"]
@@ -71,16 +72,24 @@ def write_boxes(path: str | os.PathLike[str], boxes: Boxes) -> None:
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+def _data_error(message: str) -> BEVMTLError:
+    """A ``DataError`` (imported here: ``bevmtl.data.semantickitti`` imports this module)."""
+    from bevmtl.data.semantickitti import DataError
+
+    return DataError(message)
+
+
 def read_boxes(path: str | os.PathLike[str]) -> Boxes:
     """Read a boxes file written by ``write_boxes`` (see there for the columns).
 
-    Raises ``ValueError`` naming the file and line for a malformed line.
+    Raises ``DataError`` (a ``ValueError``) naming the file and line for a malformed line, or
+    the file for one that cannot be read as UTF-8 text.
     """
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as err:
-        raise ValueError(f"{p}: cannot read boxes file: {err}") from err
+        raise _data_error(f"{p}: cannot read boxes file: {err}") from err
     names: list[str] = []
     rows: list[list[float]] = []
     ints: list[tuple[int, int, int]] = []
@@ -108,7 +117,7 @@ def _parse_box_line(
     parts = line.split()
     where = f"{path}:{no}"
     if len(parts) != 11:
-        raise ValueError(
+        raise _data_error(
             f"{where}: expected 11 columns (class_name x y z l w h yaw instance_id moving "
             f"num_points), got {len(parts)}"
         )
@@ -116,13 +125,13 @@ def _parse_box_line(
         values = [float(v) for v in parts[1:8]]
         inst, moving, count = (int(v) for v in parts[8:11])
     except ValueError as err:
-        raise ValueError(f"{where}: not a number ({err})") from err
+        raise _data_error(f"{where}: not a number ({err})") from err
     if not all(math.isfinite(v) for v in values):
-        raise ValueError(f"{where}: box values must be finite, got {parts[1:8]}")
+        raise _data_error(f"{where}: box values must be finite, got {parts[1:8]}")
     if min(values[3:6]) <= 0:
-        raise ValueError(f"{where}: box sizes l, w, h must be positive, got {parts[4:7]}")
+        raise _data_error(f"{where}: box sizes l, w, h must be positive, got {parts[4:7]}")
     if inst < 0 or inst > 0xFFFF or moving not in (0, 1) or count < 0:
-        raise ValueError(
+        raise _data_error(
             f"{where}: instance_id must be in 0..65535, moving 0 or 1 and num_points >= 0, "
             f"got {parts[8:11]}"
         )

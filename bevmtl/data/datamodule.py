@@ -9,7 +9,10 @@ A sample is a plain dict (DESIGN.md §3):
 * ``boxes``: ``(M, 7) float32`` objects of frame t (x, y, z, l, w, h, yaw; its LiDAR frame,
   metres, radians) and ``box_labels``: ``(M,) int64`` class index, when boxes are asked for
   (``box_classes``) and the window has a source of them (``BoxSpec``);
-* ``meta``: ``{"sequence", "frame", "padded", "num_points"}``.
+* ``meta``: ``{"sequence", "frame", "padded", "num_points", "num_raw_points"}``, plus
+  ``"point_kept"``: ``(N_raw,) bool`` torch tensor, which points of the ``.bin`` of frame t the
+  sample holds, only when non-finite points were dropped from it (``Frame.kept``);
+  ``num_raw_points`` is the ``.bin``'s point count (for an augmented sample, its own count).
 
 The training split keeps only windows whose frame t has at least ``min_moving_points`` moving
 points (the paper's frame filter). With augmentations (``bevmtl.data.augment``) the filter
@@ -29,6 +32,7 @@ import hashlib
 import json
 import logging
 import os
+import zipfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,24 +42,35 @@ import numpy as np
 import numpy.typing as npt
 import pytorch_lightning as pl
 import torch
-from torch.utils.data import DataLoader, Dataset, get_worker_info
+from torch.utils.data import DataLoader, Dataset
 
 from bevmtl.data.augment import moving_points
 from bevmtl.data.bev import DEFAULT_CHANNELS, BEVEncoder, LabelRule
 from bevmtl.data.boxes import Boxes
 from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
+from bevmtl.data.requests import DataRequest, SampleFields, merge_requests, stack_fields
+from bevmtl.data.sampling import EpochSampler, sample_rng, split_key
 from bevmtl.data.semantickitti import (
     SPLITS,
     DataError,
     Frame,
     SemanticKITTIIndex,
+    SemanticKITTISequence,
     Window,
     read_label,
+    window_positions,
 )
 from bevmtl.fileio import atomic_path, atomic_write_text
 from bevmtl.geometry import BEVGrid
 
-__all__ = ["BEVDataModule", "BoxSpec", "WindowDataset", "collate_windows"]
+__all__ = [
+    "BEVDataModule",
+    "BoxSpec",
+    "WindowCollate",
+    "WindowDataset",
+    "collate_windows",
+    "raw_point_cells",
+]
 
 log = logging.getLogger(__name__)
 
@@ -119,6 +134,61 @@ def _fingerprint(*parts: object) -> str:
     return h.hexdigest()[:16]
 
 
+def _file_stamp(path: Path, base: Path) -> tuple[str, int, int]:
+    """``(path relative to base, size [bytes], mtime [ns])`` of an input file, or
+    ``(path, -1, -1)`` where it does not exist: what a cache entry is keyed on."""
+    try:
+        st = path.stat()
+    except OSError:
+        return (path.relative_to(base).as_posix(), -1, -1)
+    return (path.relative_to(base).as_posix(), st.st_size, st.st_mtime_ns)
+
+
+def _window_stamp(seq: SemanticKITTISequence, t: int, num_frames: int) -> str:
+    """The identity of every file the window ending at position ``t`` is made of: its T scans
+    and their label files, the poses and calibration files and frame t's boxes file."""
+    positions, _ = window_positions(t, num_frames)
+    paths = [seq.path / seq.poses_file, seq.path / seq.calib_file, seq.boxes_path(t)]
+    for pos in dict.fromkeys(positions):
+        paths += [seq.scan_path(pos), seq.label_path(pos)]
+    return json.dumps([_file_stamp(p, seq.path) for p in paths])
+
+
+def _sample_stamp(index: Any, k: int) -> str:
+    """The input stamp of window ``k`` of ``index``: ``_window_stamp`` for a SemanticKITTI
+    sequence; for another layout the files its ``input_files(k)`` names, if it has that method;
+    else "" (such a cache entry is keyed on the dataset settings only)."""
+    name, t = index.items[k]
+    seq = index.sequences[name]
+    if isinstance(seq, SemanticKITTISequence):
+        return _window_stamp(seq, t, index.num_frames)
+    files = getattr(index, "input_files", None)
+    if callable(files):
+        return json.dumps([_file_stamp(Path(f).resolve(), Path("/")) for f in files(k)])
+    return ""
+
+
+#: Key of the input stamp (``_window_stamp``) inside a cached sample's ``.npz``.
+_STAMP_KEY = "input_stamp"
+
+
+def _read_cached(path: Path, stamp: str) -> dict[str, Any] | None:
+    """The arrays of a cached sample, or None where it is missing, unreadable or was made from
+    other input files (its stamp differs): the caller recomputes and overwrites it."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            arrays = {key: z[key] for key in z.files}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+        log.warning("%s: unreadable cached sample, recomputing it (%s)", path, err)
+        return None
+    if str(arrays.pop(_STAMP_KEY, "")) != stamp:
+        log.debug("%s: input files changed since it was cached, recomputing it", path)
+        return None
+    return arrays
+
+
 class WindowDataset(Dataset[dict[str, Any]]):
     """Windows of a split as samples (see the module docstring).
 
@@ -133,10 +203,12 @@ class WindowDataset(Dataset[dict[str, Any]]):
         min_moving_points: with ``augment``, a draw whose frame t has fewer moving points is
             redrawn up to ``redraws`` times (the frame filter after augmentation).
         box_spec: detection labels to add to each sample (``BoxSpec``), or None.
+        fields: extra per-sample arrays asked for by tasks (``bevmtl.data.requests``).
 
-    Random streams: one ``numpy`` generator per process, seeded from ``augment.seed``, the
-    data-loader worker's torch seed (which ``seed_everything`` and the epoch determine) and the
-    DDP rank, so a run is reproducible and workers and ranks draw different augmentations.
+    Samples are indexed by position or by the sample keys of ``bevmtl.data.sampling``
+    (``epoch * len + position``): each sample's augmentation is drawn from a generator seeded
+    with ``(augment.seed, epoch, position)`` alone, so a run, and a run resumed from a
+    checkpoint, draws the same whatever the workers, ranks or processes that load it.
     """
 
     def __init__(
@@ -150,9 +222,11 @@ class WindowDataset(Dataset[dict[str, Any]]):
         min_moving_points: int = 0,
         redraws: int = 3,
         box_spec: BoxSpec | None = None,
+        fields: Sequence[SampleFields] = (),
     ) -> None:
         self.index = index
         self.box_spec = box_spec
+        self.fields = tuple(fields)
         self.encoder = encoder
         self.label_map = label_map
         self.items = list(range(len(index))) if items is None else list(items)
@@ -160,25 +234,15 @@ class WindowDataset(Dataset[dict[str, Any]]):
         self.cache_dir = Path(cache_dir) if cache_dir is not None and augment is None else None
         self.min_moving_points = min_moving_points
         self.redraws = redraws
-        self._rng: np.random.Generator | None = None
-        self._rng_key: tuple[int, int] | None = None
         self.short_draws = 0  # kept windows whose every redraw fell short of the filter
 
-    def generator(self) -> np.random.Generator:
-        """This process's augmentation stream (see the class docstring)."""
-        info = get_worker_info()
-        key = (info.id, info.seed) if info is not None else (-1, torch.initial_seed())
-        if self._rng is None or self._rng_key != key:
-            seed = int(getattr(self.augment, "seed", 0))
-            dist = torch.distributed
-            rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
-            self._rng = np.random.default_rng([seed, key[1] % (1 << 63), key[0] + 1, rank])
-            self._rng_key = key
-        return self._rng
+    def generator(self, epoch: int, position: int) -> np.random.Generator:
+        """The augmentation draws of the sample at ``position`` in epoch ``epoch``."""
+        return sample_rng(int(getattr(self.augment, "seed", 0)), epoch, position)
 
-    def _augmented(self, window: Window) -> Window:
+    def _augmented(self, window: Window, epoch: int, position: int) -> Window:
         assert self.augment is not None
-        rng = self.generator()
+        rng = self.generator(epoch, position)
         out = self.augment(window, rng)
         if self.min_moving_points <= 0:
             return out
@@ -199,28 +263,38 @@ class WindowDataset(Dataset[dict[str, Any]]):
         seq, t = self.index.items[k]
         return self.cache_dir / seq / f"{self.index.sequences[seq].frame_ids[t]:06d}.npz"
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
+    def __getitem__(self, key: int) -> dict[str, Any]:
+        epoch, i = split_key(key, len(self.items))  # EpochSampler keys; a plain position is epoch 0
         k = self.items[i]
         seq, t = self.index.items[k]
         path = self._cache_path(k)
-        if path is not None and path.exists():
-            with np.load(path) as z:
-                arrays = {key: z[key] for key in z.files}
-        else:
+        # a cached sample is used only while every file it was made from is unchanged
+        stamp = _sample_stamp(self.index, k) if path is not None else ""
+        arrays = _read_cached(path, stamp) if path is not None else None
+        if arrays is None:
             window = self.index[k]
             if self.augment is not None:
-                window = self._augmented(window)
+                window = self._augmented(window, epoch, i)
             enc = self.encoder.encode_window(window, self.label_map)
             arrays = {"bev": enc.bev, "point_cells": enc.cells, "padded": np.array(enc.padded)}
             if enc.motion is not None and enc.point_motion is not None:
                 arrays["motion"] = enc.motion
                 arrays["point_motion"] = enc.point_motion
+            # which points of the .bin frame t holds (None: all); augmented frames have None
+            kept = window.frames[0].kept
+            if kept is not None:
+                arrays["point_kept"] = kept
             found = self.box_spec.boxes(window) if self.box_spec is not None else None
             if found is not None:
                 arrays["boxes"], arrays["box_labels"] = found
+            for spec in self.fields:
+                extra = spec(window, enc.cells, self.encoder.grid)
+                if extra is not None:
+                    arrays.update({f"{_FIELD}{k}": np.asarray(v) for k, v in extra.items()})
             if path is not None:
                 with atomic_path(path, suffix=".npz") as tmp:
-                    np.savez(tmp, **arrays)
+                    np.savez(tmp, **{**arrays, _STAMP_KEY: np.array(stamp)})
+        num_points = len(arrays["point_cells"])
         sample: dict[str, Any] = {
             "bev": torch.from_numpy(arrays["bev"]),
             "point_cells": torch.from_numpy(arrays["point_cells"]),
@@ -228,16 +302,60 @@ class WindowDataset(Dataset[dict[str, Any]]):
                 "sequence": seq,
                 "frame": int(self.index.sequences[seq].frame_ids[t]),
                 "padded": [bool(p) for p in arrays["padded"]],
-                "num_points": len(arrays["point_cells"]),
+                "num_points": num_points,
+                "num_raw_points": len(arrays["point_kept"])
+                if "point_kept" in arrays
+                else num_points,
             },
         }
+        if "point_kept" in arrays:
+            sample["meta"]["point_kept"] = torch.from_numpy(arrays["point_kept"])
         if "motion" in arrays:
             sample["motion"] = torch.from_numpy(arrays["motion"].astype(np.int64))
             sample["point_motion"] = torch.from_numpy(arrays["point_motion"])
         if "boxes" in arrays:
             sample["boxes"] = torch.from_numpy(arrays["boxes"].reshape(-1, 7))
             sample["box_labels"] = torch.from_numpy(arrays["box_labels"].reshape(-1))
+        for name, value in arrays.items():
+            if name.startswith(_FIELD):
+                sample[name.removeprefix(_FIELD)] = torch.from_numpy(np.asarray(value))
         return sample
+
+
+#: prefix of task-requested field arrays in a sample's arrays and cache files
+_FIELD = "field__"
+
+
+def raw_point_cells(cells: torch.Tensor, meta: Mapping[str, Any]) -> torch.Tensor:
+    """``(N_raw,) int64`` cell of every point of frame t's ``.bin`` from a sample's
+    ``point_cells (N,)`` (its finite points) and ``meta``: points the reader dropped as
+    non-finite (``meta["point_kept"]`` False) get -1, like points outside the grid."""
+    kept = meta.get("point_kept")
+    if kept is None:
+        return cells
+    kept = torch.as_tensor(kept, dtype=torch.bool)
+    if int(kept.sum()) != len(cells):
+        raise DataError(
+            f"sequence {meta.get('sequence')} scan {meta.get('frame')}: {len(cells)} point cells "
+            f"for {int(kept.sum())} kept points"
+        )
+    full = torch.full((len(kept),), -1, dtype=cells.dtype, device=cells.device)
+    full[kept.to(cells.device)] = cells
+    return full
+
+
+class WindowCollate:
+    """``collate_windows`` plus the task-requested fields (``stack_fields``); picklable, so
+    it works with data-loader workers."""
+
+    def __init__(self, fields: Sequence[SampleFields] = ()) -> None:
+        self.fields = tuple(fields)
+
+    def __call__(self, samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+        batch = collate_windows(samples)
+        for spec in self.fields:
+            batch.update(stack_fields(samples, spec))
+        return batch
 
 
 def collate_windows(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -313,6 +431,8 @@ class BEVDataModule(pl.LightningDataModule):
         box_classes: detection classes to put in the samples (``boxes``, ``box_labels``), or
             None for no detection labels (the detection task config fills it in).
         box_source / min_box_points: see ``BoxSpec``.
+        seed: the training order's seed (``EpochSampler``: each epoch's order is a function of
+            the seed and the epoch, so a resumed run continues with the order it would have had).
     """
 
     def __init__(
@@ -343,12 +463,19 @@ class BEVDataModule(pl.LightningDataModule):
         box_classes: Sequence[str] | None = None,
         box_source: str = "auto",
         min_box_points: int = 5,
+        seed: int = 0,
     ) -> None:
         super().__init__()
+        self.seed = seed
         self.box_source, self.min_box_points = box_source, min_box_points
         self.box_spec = (
             BoxSpec(tuple(box_classes), box_source, min_box_points) if box_classes else None
         )
+        from bevmtl.errors import ConfigError
+
+        for name, value, least in (("batch_size", batch_size, 1), ("num_workers", num_workers, 0)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ConfigError(f"data.{name} must be an int >= {least}, got {value!r}")
         if num_frames < 1:
             raise ValueError(f"data.num_frames must be >= 1, got {num_frames}")
         if min_moving_points < 0:
@@ -385,6 +512,17 @@ class BEVDataModule(pl.LightningDataModule):
         self._frequencies = list(class_frequencies) if class_frequencies is not None else None
         self.cache_dir = Path(cache_dir) if cache_dir else self.root / ".bevmtl_cache"
         self.datasets: dict[str, WindowDataset] = {}
+        self.fields: tuple[SampleFields, ...] = ()
+
+    def request(self, requests: Iterable[DataRequest]) -> None:
+        """Provide what the tasks ask for (``Task.data_request``): boxes of their classes
+        (from ``box_source``, at least ``min_box_points`` points) and their sample fields.
+        Call before ``setup``; datasets built earlier are dropped."""
+        merged = merge_requests(requests)
+        if merged.box_classes:
+            self.box_spec = BoxSpec(merged.box_classes, self.box_source, self.min_box_points)
+        self.fields = merged.fields
+        self.datasets.clear()
 
     # ------------------------------------------------------------------ preparation
 
@@ -428,6 +566,20 @@ class BEVDataModule(pl.LightningDataModule):
         table = hashlib.sha256(self.label_map.table.tobytes()).hexdigest()
         return _fingerprint(files, table, self.grid.to_dict(), self.encoder.label_rule)
 
+    def _inputs_fingerprint(self, index: SemanticKITTIIndex) -> str:
+        """``_labels_fingerprint`` plus the identity (size, mtime) of every scan, boxes file,
+        poses and calibration file of ``index``: for caches of what windows hold (points,
+        compensation, pasted objects), not only of what their labels count."""
+        files = []
+        for name, seq in index.sequences.items():
+            if not isinstance(seq, SemanticKITTISequence):  # another layout: its own labels key
+                continue
+            paths = [seq.path / seq.poses_file, seq.path / seq.calib_file]
+            for i in range(len(seq)):
+                paths += [seq.scan_path(i), seq.boxes_path(i)]
+            files.append((name, [_file_stamp(p, seq.path) for p in paths]))
+        return _fingerprint(self._labels_fingerprint(index), files)
+
     def moving_point_counts(self, index: SemanticKITTIIndex) -> list[int]:
         """Moving points of frame t of every window of ``index`` (cached by fingerprint)."""
         fp = self._labels_fingerprint(index)
@@ -465,7 +617,7 @@ class BEVDataModule(pl.LightningDataModule):
         describe = getattr(self.augment, "describe", None)
         spec = describe() if callable(describe) else repr(self.augment)
         fp = _fingerprint(
-            self._labels_fingerprint(index), spec, self.min_moving_points, self.num_frames
+            self._inputs_fingerprint(index), spec, self.min_moving_points, self.num_frames
         )
         path = self._cache_root() / f"augmented_filter_{fp}.json"
         if path.exists():
@@ -562,6 +714,7 @@ class BEVDataModule(pl.LightningDataModule):
                 self.poses_file,
                 hashlib.sha256(self.label_map.table.tobytes()).hexdigest(),
                 repr(self.box_spec),
+                [f.fingerprint() for f in self.fields],
             )
             cache = self._cache_root() / f"bev_{fp}"
         return WindowDataset(
@@ -573,6 +726,7 @@ class BEVDataModule(pl.LightningDataModule):
             cache,
             min_moving_points,
             box_spec=self.box_spec,
+            fields=self.fields,
         )
 
     # ------------------------------------------------------------------ class frequencies
@@ -591,7 +745,7 @@ class BEVDataModule(pl.LightningDataModule):
             log.info("class frequencies (static, moving), augmented: %s", self._frequencies)
             return self._frequencies
         ds = self.datasets["train"]
-        fp = _fingerprint(self._labels_fingerprint(ds.index), ds.items, self.num_frames)
+        fp = _fingerprint(self._inputs_fingerprint(ds.index), ds.items, self.num_frames)
         path = self._cache_root() / f"class_frequencies_{fp}.json"
         if path.exists():
             self._frequencies = list(json.loads(path.read_text())["frequencies"])
@@ -614,13 +768,17 @@ class BEVDataModule(pl.LightningDataModule):
     # ------------------------------------------------------------------ loaders
 
     def _loader(self, name: str, shuffle: bool) -> DataLoader[dict[str, Any]]:
+        dataset = self.datasets[name]
+        # the training order is a function of (seed, epoch) (bevmtl.data.sampling)
+        sampler = EpochSampler(len(dataset), self.seed) if shuffle else None
         return DataLoader(
-            self.datasets[name],
+            dataset,
             batch_size=self.batch_size,
-            shuffle=shuffle,
+            sampler=sampler,
+            shuffle=False,
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
-            collate_fn=collate_windows,
+            collate_fn=WindowCollate(self.fields),
             persistent_workers=self.num_workers > 0,
             drop_last=False,
         )

@@ -27,7 +27,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bevmtl.data.boxes import Boxes
-from bevmtl.data.semantickitti import DataError, read_scan, read_text_file
+from bevmtl.data.semantickitti import DataError, check_rigid, read_scan, read_text_file
 
 __all__ = [
     "KITTI_CLASS_MAP",
@@ -58,6 +58,9 @@ _REQUIRED_CALIB: dict[str, tuple[int, int]] = {
     "R0_rect": (3, 3),
     "Tr_velo_to_cam": (3, 4),
 }
+#: Entries that must be rotations (``R0_rect``) or rigid transforms (``Tr_velo_to_cam``):
+#: ``check_rigid`` within ``RIGID_TOLERANCE``; a scaled or sheared one would distort the boxes.
+_RIGID_CALIB = ("R0_rect", "Tr_velo_to_cam")
 #: Other spellings of the same entries (KITTI tracking / raw-data calibration files).
 _CALIB_ALIASES: dict[str, str] = {"R_rect": "R0_rect", "Tr_velo_cam": "Tr_velo_to_cam"}
 
@@ -71,11 +74,13 @@ def read_object_calib(path: str | os.PathLike[str]) -> dict[str, F64]:
         there (``R_rect`` / ``Tr_velo_cam`` are accepted as their other names).
 
     Raises:
-        DataError: missing file, malformed line (``file:line``), or a missing required entry.
+        DataError: missing file, malformed line (``file:line``), a missing required entry, or
+            an ``R0_rect`` / ``Tr_velo_to_cam`` that is not a rotation / rigid (``file:line``).
     """
     p = Path(path)
     text = read_text_file(p, "calibration")
     out: dict[str, F64] = {}
+    lines: dict[str, int] = {}
     for no, raw in enumerate(text.splitlines(), start=1):
         line = raw.strip()
         if not line:
@@ -93,11 +98,16 @@ def read_object_calib(path: str | os.PathLike[str]) -> dict[str, F64]:
         if not np.isfinite(values).all():
             raise DataError(f"{p}:{no}: '{key}' holds NaN or inf")
         out[key] = values.reshape(3, -1)
+        lines[key] = no
     for key, shape in _REQUIRED_CALIB.items():
         if key not in out:
             raise DataError(f"{p}: no '{key}' entry; found {sorted(out)}")
         if out[key].shape != shape:
-            raise DataError(f"{p}: '{key}' must be {shape[0]}x{shape[1]}, got {out[key].shape}")
+            raise DataError(
+                f"{p}:{lines[key]}: '{key}' must be {shape[0]}x{shape[1]}, got {out[key].shape}"
+            )
+    for key in _RIGID_CALIB:
+        check_rigid(f"{p}:{lines[key]}", out[key], f"'{key}'")
     return out
 
 
@@ -321,7 +331,8 @@ class KITTIObjectDataset:
             p = Path(ids)
             if not p.is_file():
                 raise DataError(f"{p}: frame id list not found")
-            raw: list[str | int] = [ln.strip() for ln in p.read_text().splitlines() if ln.strip()]
+            text = read_text_file(p, "frame id list")
+            raw: list[str | int] = [ln.strip() for ln in text.splitlines() if ln.strip()]
             where = str(p)
         else:
             raw, where = list(ids), "ids"

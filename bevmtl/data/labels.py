@@ -7,7 +7,8 @@ Predictions go back to the official tools as raw 9 (static) / 251 (moving).
 
 A learning-map YAML in the official semantic-kitti-api format (``learning_map``,
 ``learning_map_inv``, ``learning_ignore``; e.g. ``semantic-kitti-mos.yaml``) replaces the default
-with ``MotionLabelMap.from_yaml(path)``.
+with ``MotionLabelMap.from_yaml(path)``; a file that cannot be read or is not such a map raises
+``ConfigError`` (a project error, ``ValueError``) naming the file.
 """
 
 from __future__ import annotations
@@ -21,6 +22,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import yaml
+
+from bevmtl.errors import ConfigError
 
 __all__ = [
     "IGNORE",
@@ -109,38 +112,45 @@ class MotionLabelMap:
         p = Path(path)
         try:
             doc = yaml.safe_load(p.read_text(encoding="utf-8"))
-        except (OSError, yaml.YAMLError) as err:
-            raise ValueError(f"{p}: cannot read learning map: {err}") from err
+        except (OSError, UnicodeDecodeError, RecursionError, yaml.YAMLError) as err:
+            reason = " ".join(str(err).split()) or type(err).__name__
+            raise ConfigError(f"{p}: cannot read learning map: {reason}") from err
         return cls.from_mapping(doc, source=str(p))
 
     @classmethod
     def from_mapping(cls, doc: Mapping[str, Any], source: str = "<mapping>") -> MotionLabelMap:
         for key in ("learning_map", "learning_map_inv"):
             if not isinstance(doc, Mapping) or not isinstance(doc.get(key), Mapping):
-                raise ValueError(f"{source}: learning map has no '{key}' mapping")
+                raise ConfigError(f"{source}: learning map has no '{key}' mapping")
         try:
             lmap = {int(k): int(v) for k, v in doc["learning_map"].items()}
             inv = {int(k): int(v) for k, v in doc["learning_map_inv"].items()}
             ignore = {int(k) for k, v in (doc.get("learning_ignore") or {}).items() if v}
-        except (AttributeError, TypeError, ValueError) as err:
-            raise ValueError(f"{source}: learning map ids must be integers ({err})") from err
+        except (AttributeError, TypeError, ValueError, OverflowError) as err:
+            raise ConfigError(f"{source}: learning map ids must be integers ({err})") from err
         moving_cls = {c for c, raw in inv.items() if raw > 250}
         if len(moving_cls) != 1:
-            raise ValueError(
+            raise ConfigError(
                 f"{source}: learning_map_inv must have exactly one class with a raw id > 250 "
                 f"(the moving class), found {sorted(moving_cls)}"
             )
         static_cls = {c for c in inv if c not in moving_cls and c not in ignore}
         if len(static_cls) != 1:
-            raise ValueError(
+            raise ConfigError(
                 f"{source}: expected one static (non-moving, non-ignored) learning class, "
                 f"found {sorted(static_cls)}"
             )
         (mov,), (sta,) = moving_cls, static_cls
+        for cls_id in (sta, mov):
+            if not 0 <= inv[cls_id] < (1 << 16):
+                raise ConfigError(
+                    f"{source}: learning_map_inv[{cls_id}] = {inv[cls_id]} is not a 16-bit "
+                    "semantic id (it is written into prediction files)"
+                )
         table = np.full(1 << 16, IGNORE, dtype=np.uint8)
         for raw, cls_id in lmap.items():
             if not 0 <= raw < (1 << 16):
-                raise ValueError(f"{source}: learning_map key {raw} is not a 16-bit semantic id")
+                raise ConfigError(f"{source}: learning_map key {raw} is not a 16-bit semantic id")
             if cls_id == mov:
                 table[raw] = MOVING
             elif cls_id == sta:

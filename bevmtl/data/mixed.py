@@ -11,16 +11,18 @@ samples that carry its labels (DESIGN.md §3).
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytorch_lightning as pl
 import torch
-from torch.utils.data import ConcatDataset, DataLoader, WeightedRandomSampler
+from torch.utils.data import ConcatDataset, DataLoader
 
-from bevmtl.data.datamodule import BEVDataModule, collate_windows
+from bevmtl.data.datamodule import BEVDataModule, WindowCollate
+from bevmtl.data.requests import DataRequest, SampleFields, merge_requests
+from bevmtl.data.sampling import EpochConcatDataset, EpochSampler
 from bevmtl.data.semantickitti import DataError, Frame, Window
 
 __all__ = ["KITTIObjectDataModule", "KITTIObjectIndex", "MixedDataModule"]
@@ -217,6 +219,7 @@ class MixedDataModule(pl.LightningDataModule):
         self.seed = seed
         self.grid, self.encoder, self.num_frames = first.grid, first.encoder, first.num_frames
         self.label_map = first.label_map
+        self.fields: tuple[SampleFields, ...] = ()
 
     @property
     def num_channels(self) -> int:
@@ -225,6 +228,13 @@ class MixedDataModule(pl.LightningDataModule):
     def prepare_data(self) -> None:
         for dm in self.sources.values():
             dm.prepare_data()
+
+    def request(self, requests: Iterable[DataRequest]) -> None:
+        """Pass the tasks' requests to every source (``BEVDataModule.request``)."""
+        requests = list(requests)
+        for dm in self.sources.values():
+            dm.request(requests)
+        self.fields = merge_requests(requests).fields
 
     def setup(self, stage: str | None = None) -> None:
         for dm in self.sources.values():
@@ -248,13 +258,13 @@ class MixedDataModule(pl.LightningDataModule):
 
     def _loader(self, datasets: list[Any], sampler: Any = None) -> DataLoader[dict[str, Any]]:
         return DataLoader(
-            ConcatDataset(datasets),
+            EpochConcatDataset(datasets),
             batch_size=self.batch_size,
             sampler=sampler,
             shuffle=False,
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
-            collate_fn=collate_windows,
+            collate_fn=WindowCollate(self.fields),
             persistent_workers=self.num_workers > 0,
         )
 
@@ -267,10 +277,10 @@ class MixedDataModule(pl.LightningDataModule):
                 weights.append(torch.full((len(ds),), self.ratios[name] / len(ds)))
         if not datasets:
             raise DataError("data.sources: no training windows in any source with a ratio > 0")
-        w = torch.cat(weights).double().tolist()
+        w = torch.cat(weights).double()
         n = self.epoch_size or len(w)
-        generator = torch.Generator().manual_seed(self.seed)
-        sampler = WeightedRandomSampler(w, num_samples=n, replacement=True, generator=generator)
+        # drawn from (seed, epoch) alone, so that a resumed run draws what it would have drawn
+        sampler = EpochSampler(len(w), self.seed, weights=w, num_samples=n)
         log.info("mixing %s over %d samples per epoch", self.ratios, n)
         return self._loader(datasets, sampler)
 

@@ -9,7 +9,8 @@ On disk (one folder per sequence, ``root/sequences/NN/``):
 * ``calib.txt``: lines ``NAME: 12 floats``; ``Tr`` maps LiDAR to camera-0 coordinates.
 
 LiDAR-frame poses are ``T_velo_i = Tr^-1 . P_i . Tr`` (semantic-kitti-api ``parse_poses``).
-Every reader raises ``DataError`` (a ``ValueError``) naming the file and what is wrong.
+Every reader raises ``DataError`` (a ``ValueError``) naming the file and what is wrong. Poses and
+``Tr`` must be rigid (a rotation plus a translation): ``check_rigid`` with ``RIGID_TOLERANCE``.
 """
 
 from __future__ import annotations
@@ -17,10 +18,10 @@ from __future__ import annotations
 import logging
 import os
 import re
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
-from functools import cached_property
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -32,6 +33,7 @@ from bevmtl.fileio import atomic_path, atomic_write_text
 
 __all__ = [
     "KITTI_TR_SEQ00",
+    "RIGID_TOLERANCE",
     "SPLITS",
     "DataError",
     "Frame",
@@ -39,6 +41,7 @@ __all__ = [
     "SemanticKITTISequence",
     "Window",
     "cam_to_velo_poses",
+    "check_rigid",
     "read_calib",
     "read_calib_tr",
     "read_label",
@@ -73,8 +76,55 @@ KITTI_TR_SEQ00 = np.array(
 )
 
 
+#: Tolerance of the rigidity check of poses and ``Tr`` (``check_rigid``): both
+#: ``max |R^T R - I|`` and ``|det R - 1|`` of the 3x3 rotation part must stay within it. The
+#: shared real files measure at most 1.5e-6 and 1.6e-6 (SemanticKITTI seq 08 ``poses.txt``, 4071
+#: lines; KITTI seq 00 ground truth and SuMa poses stay below 1.1e-6, both ``Tr`` below 1e-7):
+#: KITTI writes 6-9 significant digits. 1e-3 leaves a margin of over 500x for files written
+#: with fewer digits and still rejects a scale, shear or mirror of 0.1 % or more.
+RIGID_TOLERANCE = 1e-3
+
+
 class DataError(BEVMTLError):
     """A data file that does not have the published format; the message names the file."""
+
+
+def _rigid_failure(matrices: npt.ArrayLike, tol: float) -> tuple[int, float, float] | None:
+    """``(index, max |R^T R - I|, det R)`` of the first matrix that is not rigid, or None."""
+    m = np.asarray(matrices, dtype=np.float64)
+    rot = m[..., :3, :3].reshape(-1, 3, 3)
+    with np.errstate(all="ignore"):  # huge finite entries overflow to inf: a failure below
+        orth = np.abs(np.einsum("nji,njk->nik", rot, rot) - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(rot)
+        # written as "not <=" so that NaN (inf - inf) fails too
+        bad = ~(orth <= tol) | ~(np.abs(det - 1.0) <= tol)
+    if not bad.any():
+        return None
+    k = int(np.flatnonzero(bad)[0])
+    return k, float(orth[k]), float(det[k])
+
+
+def _rigid_message(what: str, orth: float, det: float, tol: float) -> str:
+    return (
+        f"{what} is not a rigid transform: its 3x3 part is not a rotation (max |R^T R - I| = "
+        f"{orth:.3g}, det = {det:.6g}, tolerance {tol:g}; scaled, sheared or mirrored)"
+    )
+
+
+def check_rigid(
+    where: str, matrices: npt.ArrayLike, what: str = "pose", tol: float = RIGID_TOLERANCE
+) -> None:
+    """Raise ``DataError`` unless every ``(3, >=3)`` or ``(F, 3, >=3)`` matrix is rigid.
+
+    Rigid: the 3x3 rotation part ``R`` has ``R^T R = I`` and ``det R = +1``, both within ``tol``
+    (``RIGID_TOLERANCE``), so a scaled, sheared (even one with det 1) or mirrored matrix fails.
+    ``where`` names the file (and line) in the message; ``what`` the matrix (``"'Tr'"``).
+    """
+    failure = _rigid_failure(matrices, tol)
+    if failure is not None:
+        k, orth, det = failure
+        label = f"{what} {k + 1}" if np.ndim(matrices) == 3 else what
+        raise DataError(f"{where}: " + _rigid_message(label, orth, det, tol))
 
 
 # ----------------------------------------------------------------------------- readers
@@ -94,6 +144,8 @@ def read_text_file(path: str | os.PathLike[str], what: str) -> str:
         return p.read_text(encoding="utf-8")
     except UnicodeDecodeError as err:
         raise DataError(f"{p}: not a text file ({err})") from err
+    except OSError as err:
+        raise DataError(f"{p}: cannot read {what} file ({err})") from err
 
 
 def read_scan(path: str | os.PathLike[str]) -> npt.NDArray[np.float32]:
@@ -112,7 +164,10 @@ def read_scan(path: str | os.PathLike[str]) -> npt.NDArray[np.float32]:
         )
     if size == 0:
         raise DataError(f"{p}: empty scan (0 points)")
-    return np.fromfile(p, dtype=np.float32).reshape(-1, 4)
+    try:
+        return np.fromfile(p, dtype=np.float32).reshape(-1, 4)
+    except OSError as err:
+        raise DataError(f"{p}: cannot read scan file ({err})") from err
 
 
 def read_label(
@@ -134,7 +189,10 @@ def read_label(
             f"{p}: holds {size // 4} labels but its scan has {num_points} points "
             f"(label and scan files do not match)"
         )
-    raw = np.fromfile(p, dtype=np.uint32)
+    try:
+        raw = np.fromfile(p, dtype=np.uint32)
+    except OSError as err:
+        raise DataError(f"{p}: cannot read label file ({err})") from err
     return (raw & 0xFFFF).astype(np.uint16), (raw >> 16).astype(np.uint16)
 
 
@@ -158,7 +216,8 @@ def _read_matrix_lines(path: Path, what: str) -> list[tuple[int, str, list[float
 def read_poses(path: str | os.PathLike[str]) -> npt.NDArray[np.float64]:
     """Read a KITTI ``poses.txt``: ``(F, 4, 4) float64`` camera-0 poses (metres), as stored.
 
-    Raises ``DataError`` for a line that does not hold exactly 12 finite numbers, or no lines.
+    Raises ``DataError`` naming the line for a line that does not hold exactly 12 finite
+    numbers or whose rotation part is not a rotation (``check_rigid``), or for no lines.
     """
     p = Path(path)
     rows = _read_matrix_lines(p, "poses")
@@ -175,13 +234,16 @@ def read_poses(path: str | os.PathLike[str]) -> npt.NDArray[np.float64]:
     if not np.isfinite(poses).all():
         bad = int(np.argwhere(~np.isfinite(poses).all(axis=(1, 2)))[0, 0])
         raise DataError(f"{p}:{rows[bad][0]}: pose holds NaN or inf")
+    failure = _rigid_failure(poses, RIGID_TOLERANCE)
+    if failure is not None:
+        k, orth, det = failure
+        raise DataError(f"{p}:{rows[k][0]}: " + _rigid_message("pose", orth, det, RIGID_TOLERANCE))
     return poses
 
 
-def read_calib(path: str | os.PathLike[str]) -> dict[str, npt.NDArray[np.float64]]:
-    """Read a KITTI ``calib.txt``: ``{name: (3, 4) float64}`` for every ``NAME: 12 floats`` line."""
-    p = Path(path)
-    out: dict[str, npt.NDArray[np.float64]] = {}
+def _read_calib_lines(p: Path) -> dict[str, tuple[int, npt.NDArray[np.float64]]]:
+    """``{name: (1-based line, (3, 4) float64)}`` of a ``calib.txt`` (the last line of a name)."""
+    out: dict[str, tuple[int, npt.NDArray[np.float64]]] = {}
     for no, key, values in _read_matrix_lines(p, "calibration"):
         if not key:
             raise DataError(f"{p}:{no}: expected 'NAME: 12 numbers'")
@@ -189,19 +251,28 @@ def read_calib(path: str | os.PathLike[str]) -> dict[str, npt.NDArray[np.float64
             raise DataError(f"{p}:{no}: '{key}' has {len(values)} numbers, expected 12")
         if not np.isfinite(values).all():
             raise DataError(f"{p}:{no}: '{key}' holds NaN or inf")
-        out[key] = np.asarray(values, dtype=np.float64).reshape(3, 4)
+        out[key] = (no, np.asarray(values, dtype=np.float64).reshape(3, 4))
     return out
 
 
+def read_calib(path: str | os.PathLike[str]) -> dict[str, npt.NDArray[np.float64]]:
+    """Read a KITTI ``calib.txt``: ``{name: (3, 4) float64}`` for every ``NAME: 12 floats`` line."""
+    return {k: m for k, (_, m) in _read_calib_lines(Path(path)).items()}
+
+
 def read_calib_tr(path: str | os.PathLike[str]) -> npt.NDArray[np.float64]:
-    """``Tr`` of a ``calib.txt`` as a ``(4, 4) float64`` LiDAR -> camera-0 transform."""
-    calib = read_calib(path)
+    """``Tr`` of a ``calib.txt`` as a ``(4, 4) float64`` LiDAR -> camera-0 transform (metres).
+
+    Raises ``DataError`` naming the line where ``Tr`` is not rigid (``check_rigid``).
+    """
+    p = Path(path)
+    calib = _read_calib_lines(p)
     if "Tr" not in calib:
-        raise DataError(f"{path}: no 'Tr' (LiDAR to camera) line; found {sorted(calib)}")
+        raise DataError(f"{p}: no 'Tr' (LiDAR to camera) line; found {sorted(calib)}")
+    no, m = calib["Tr"]
+    check_rigid(f"{p}:{no}", m, "'Tr'")
     tr = np.eye(4)
-    tr[:3, :] = calib["Tr"]
-    if abs(np.linalg.det(tr[:3, :3]) - 1.0) > 1e-3:
-        raise DataError(f"{path}: 'Tr' rotation is not a rotation (det != 1)")
+    tr[:3, :] = m
     return tr
 
 
@@ -300,15 +371,54 @@ class Frame:
         points: ``(N, 4) float32`` x, y, z [m] in this scan's LiDAR frame, remission.
         semantic / instance: ``(N,) uint16`` raw ids, or ``None`` for an unlabelled sequence.
         dropped: number of non-finite points removed from the file.
+        kept: ``(N_raw,) bool``, which points of the file ``points`` holds (``points`` is
+            ``raw[kept]``), or None when they are the file's points one to one. Set only by
+            ``Frame.from_raw``; it is not a constructor field, so a Frame made with
+            ``dataclasses.replace`` (every augmentation, compensation) has None: a mask never
+            describes points it does not belong to.
     """
 
     points: npt.NDArray[np.float32]
     semantic: npt.NDArray[np.uint16] | None
     instance: npt.NDArray[np.uint16] | None
     dropped: int = 0
+    kept: npt.NDArray[np.bool_] | None = field(default=None, init=False, repr=False, compare=False)
+
+    @classmethod
+    def from_raw(
+        cls,
+        raw: npt.NDArray[np.float32],
+        semantic: npt.NDArray[np.uint16] | None = None,
+        instance: npt.NDArray[np.uint16] | None = None,
+    ) -> Frame:
+        """The frame of a scan as read, ``(N_raw, 4)`` x, y, z [m], remission, with its labels
+        ``(N_raw,)``: rows with a NaN or inf in any column dropped, counted and kept in ``kept``
+        (None when every row is finite)."""
+        finite = np.isfinite(raw).all(axis=1)
+        dropped = int(len(raw) - np.count_nonzero(finite))
+        if not dropped:
+            return cls(raw, semantic, instance)
+        frame = cls(
+            raw[finite],
+            None if semantic is None else semantic[finite],
+            None if instance is None else instance[finite],
+            dropped,
+        )
+        object.__setattr__(frame, "kept", finite)
+        return frame
 
 
 _SCAN_NAME = re.compile(r"^(\d+)\.bin$")
+_T = TypeVar("_T")
+
+
+def _file_key(path: Path) -> tuple[int, int]:
+    """``(size [bytes], mtime [ns])`` of a file, ``(-1, -1)`` where it cannot be stat'ed."""
+    try:
+        st = path.stat()
+    except OSError:
+        return (-1, -1)
+    return (st.st_size, st.st_mtime_ns)
 
 
 class SemanticKITTISequence:
@@ -344,6 +454,7 @@ class SemanticKITTISequence:
         self.frame_ids: list[int] = [n for n, _ in names]
         self._names = [Path(name).stem for _, name in names]
         self.dropped: dict[int, int] = {}
+        self._loaded: dict[str, tuple[tuple[tuple[int, int], ...], Any]] = {}
 
     @property
     def name(self) -> str:
@@ -390,18 +501,14 @@ class SemanticKITTISequence:
         sem = inst = None
         if labels and self.has_labels:
             sem, inst = read_label(self.label_path(i), num_points=len(raw))
-        finite = np.isfinite(raw).all(axis=1)
-        dropped = int(len(raw) - finite.sum())
-        if dropped:
+        frame = Frame.from_raw(raw, sem, inst)
+        if frame.dropped:
             if i not in self.dropped:
-                log.warning("%s: dropped %d non-finite points", self.scan_path(i), dropped)
-            self.dropped[i] = dropped
-            raw = raw[finite]
-            if sem is not None and inst is not None:
-                sem, inst = sem[finite], inst[finite]
-            if len(raw) == 0:
+                log.warning("%s: dropped %d non-finite points", self.scan_path(i), frame.dropped)
+            self.dropped[i] = frame.dropped
+            if len(frame.points) == 0:
                 raise DataError(f"{self.scan_path(i)}: no finite points")
-        return Frame(raw, sem, inst, dropped)
+        return frame
 
     def scan(self, i: int) -> npt.NDArray[np.float32]:
         """``(N, 4) float32`` x, y, z [m] (this scan's LiDAR frame) and remission of scan ``i``."""
@@ -415,15 +522,29 @@ class SemanticKITTISequence:
         assert f.semantic is not None and f.instance is not None
         return f.semantic, f.instance
 
-    @cached_property
+    def _from_files(self, name: str, paths: Sequence[Path], load: Callable[[], _T]) -> _T:
+        """``load()``, kept while the ``(size, mtime)`` of ``paths`` stay the same: a poses or
+        calibration file rewritten during a run is read again, never served stale."""
+        key = tuple(_file_key(p) for p in paths)
+        hit = self._loaded.get(name)
+        if hit is None or hit[0] != key:
+            hit = (key, load())
+            self._loaded[name] = hit
+        return hit[1]
+
+    @property
     def calib_tr(self) -> npt.NDArray[np.float64]:
         """``(4, 4)`` LiDAR -> camera-0 transform from the sequence's calibration file."""
-        return read_calib_tr(self.path / self.calib_file)
+        path = self.path / self.calib_file
+        return self._from_files("calib_tr", [path], lambda: read_calib_tr(path))
 
-    @cached_property
+    @property
     def poses_cam(self) -> npt.NDArray[np.float64]:
         """``(F, 4, 4) float64`` camera-0 poses as stored, one per scan (extra lines are cut)."""
         path = self.path / self.poses_file
+        return self._from_files("poses_cam", [path], lambda: self._read_poses_cam(path))
+
+    def _read_poses_cam(self, path: Path) -> npt.NDArray[np.float64]:
         poses = read_poses(path)
         if len(poses) < len(self):
             raise DataError(f"{path}: {len(poses)} poses for {len(self)} scans (too few lines)")
@@ -435,10 +556,14 @@ class SemanticKITTISequence:
             )
         return poses[self.frame_ids]
 
-    @cached_property
+    @property
     def poses(self) -> npt.NDArray[np.float64]:
-        """``(F, 4, 4) float64`` LiDAR poses ``T_velo = Tr^-1 . P . Tr`` (metres)."""
-        return cam_to_velo_poses(self.poses_cam, self.calib_tr)
+        """``(F, 4, 4) float64`` LiDAR poses ``T_velo = Tr^-1 . P . Tr`` (metres); read once and
+        kept while the poses and calibration files are unchanged (size, mtime)."""
+        files = [self.path / self.poses_file, self.path / self.calib_file]
+        return self._from_files(
+            "poses", files, lambda: cam_to_velo_poses(self.poses_cam, self.calib_tr)
+        )
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,9 @@ Scene (world frame: z up, road surface at z = 0, metres)
 * The ego drives in the right lane of the main street, brakes, turns left or right at the junction
   into the cross street and speeds up again; its pitch and roll are zero.
 * "Quiet" stretches (``SynthConfig.quiet_stretches`` x ``quiet_length`` frames): every agent
-  stands still, so those scans hold no moving point; agents may also pause on their own.
+  stands still, so those scans hold no moving point; agents may also pause on their own. The
+  stretches together cover at most half of a sequence (``MAX_QUIET_SHARE``; a shorter sequence
+  gets shorter stretches), so a short sequence is never quiet from end to end.
 
 An object is *moving* in frame ``i`` when its world box differs between frames ``i - 1`` and
 ``i`` (frame 0 uses frames 0 and 1); moving objects advance by ``speed * 0.1 s`` per scan. Each
@@ -141,6 +143,10 @@ _V_MIN = 0.3  # m/s; slower agents stand still, so a moving object moves >= 3 cm
 _EPS_T = 1e-6  # m; hits closer than this along a ray are ignored (ray starts inside a surface)
 _FOLIAGE_NOISE = 0.04  # m; extra range noise on tree crowns and bushes (leaves)
 _RAMP = 5  # frames over which traffic slows down before (and speeds up after) a quiet stretch
+#: Largest share of a sequence's frames its quiet stretches may cover together: longer stretches
+#: are shortened (with the default 15-frame stretch, in sequences under 30 frames), so that
+#: traffic moves in the rest (``SynthConfig.quiet_frames``).
+MAX_QUIET_SHARE = 0.5
 _EGO_KEEP_OUT = (10.0, 2.2)  # m; around the sensor: the ego car plus a following gap
 
 
@@ -170,7 +176,8 @@ class SynthConfig:
             more. Objects that cannot be placed without collisions are left out.
         walking_fraction, moving_cyclist_fraction: share of pedestrians / cyclists that move.
         stop_probability: chance that a moving agent pauses once during the sequence.
-        quiet_stretches, quiet_length: windows of ``quiet_length`` frames in which nothing moves.
+        quiet_stretches, quiet_length: windows of ``quiet_length`` frames in which nothing moves;
+            together at most half of the sequence (``quiet_frames`` says how long each is).
         box_range: objects within this horizontal distance of the sensor (metres) are listed in
             the boxes files, seen or not.
         seed: base seed of ``generate_dataset``; sequence k uses a seed derived from (seed, k).
@@ -266,6 +273,16 @@ class SynthConfig:
     def to_dict(self) -> dict[str, Any]:
         """The config as a plain dict (JSON/YAML-safe)."""
         return dataclasses.asdict(self)
+
+    @property
+    def quiet_frames(self) -> int:
+        """Frames per quiet stretch actually generated: ``quiet_length``, shortened so that the
+        stretches cover at most ``MAX_QUIET_SHARE`` of the ``num_frames`` and leave at least one
+        frame-to-frame step with motion (0: no stretch; a 2-frame sequence has none)."""
+        if self.quiet_stretches == 0:
+            return 0
+        cap = min(int(self.num_frames * MAX_QUIET_SHARE), self.num_frames - 2)
+        return min(self.quiet_length, max(cap, 0) // self.quiet_stretches)
 
 
 @dataclass
@@ -1110,10 +1127,19 @@ def _slow_windows(num: int, windows: list[tuple[int, int]]) -> F64:
 
 
 def _quiet_windows(rng: np.random.Generator, cfg: SynthConfig) -> list[tuple[int, int]]:
-    """``quiet_stretches`` non-overlapping windows of ``quiet_length`` frames in 1..F-1."""
-    n, k, length = cfg.num_frames, cfg.quiet_stretches, cfg.quiet_length
+    """``quiet_stretches`` non-overlapping windows of ``cfg.quiet_frames`` frames in 1..F-1."""
+    n, k, length = cfg.num_frames, cfg.quiet_stretches, cfg.quiet_frames
     if n < 2 or k == 0 or length == 0:
         return []
+    if length < cfg.quiet_length:
+        log.info(
+            "SynthConfig: quiet stretches shortened from %d to %d frames (%d of %d at most "
+            "quiet; MAX_QUIET_SHARE)",
+            cfg.quiet_length,
+            length,
+            k * length,
+            n,
+        )
     bounds = np.linspace(1, n, k + 1)
     out = []
     for j in range(k):

@@ -8,12 +8,18 @@ convolutions, always writes one self-contained file and needs no extra package. 
 deprecated; ``exporter="dynamo"`` selects the ``torch.export`` path instead (it needs the
 ``onnxscript`` package, writes a newer IR that is lowered to ``ir_version`` afterwards, and is
 asked for a single file with ``external_data=False``). Both give the same outputs to 1e-4.
+
+Output owners. Graph outputs are named ``<task>_<key>``; since task names may hold underscores
+(``bev_semseg_logits``), the file also records each output's task and key in its metadata
+(``bevmtl_outputs``), which ``read_io`` reads back (the FP16 and INT8 files keep it).
 """
 
 from __future__ import annotations
 
+import json
 import os
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -31,11 +37,26 @@ __all__ = [
     "export_onnx",
     "min_ir_version",
     "read_io",
+    "with_owners",
 ]
 
 EXPORTERS: tuple[str, ...] = ("torchscript", "dynamo")
 
 _ELEM_TYPES = {1: "float32", 10: "float16", 3: "int8", 2: "uint8", 7: "int64", 6: "int32"}
+
+#: ONNX ``metadata_props`` key of the outputs' owners: JSON ``{output name: [task, key]}``.
+OWNERS_KEY = "bevmtl_outputs"
+
+
+def with_owners(io: GraphIO, known: GraphIO) -> GraphIO:
+    """``io`` with each output's ``task``/``key`` taken from the same-named output of ``known``
+    (outputs ``known`` does not name keep theirs)."""
+    owners = {s.name: (s.task, s.key) for s in known.outputs if s.task is not None}
+    outputs = tuple(
+        replace(s, task=owners[s.name][0], key=owners[s.name][1]) if s.name in owners else s
+        for s in io.outputs
+    )
+    return GraphIO(io.inputs, outputs)
 
 
 class ExportError(BEVMTLError):
@@ -120,9 +141,11 @@ def export_onnx(
         if ir_version is not None:
             model.ir_version = int(ir_version)
         model.producer_name = "bevmtl"
+        owners = {s.name: [s.task, s.key] for s in graph.io.outputs}
+        onnx.helper.set_model_props(model, {OWNERS_KEY: json.dumps(owners)})
         onnx.save_model(model, str(tmp))
         check_onnx(tmp, name=final)
-    return read_io(final)
+    return with_owners(read_io(final), graph.io)
 
 
 def _single_file(model: Any, path: Path) -> None:
@@ -146,7 +169,8 @@ def check_onnx(path: str | os.PathLike[str], name: str | os.PathLike[str] | None
 def read_io(path: str | os.PathLike[str]) -> GraphIO:
     """Inputs and outputs (names, static shapes, element types) of an ONNX file.
 
-    Output specs get ``task``/``key`` from their ``<task>_<key>`` names.
+    Output specs get ``task``/``key`` from the file's ``bevmtl_outputs`` record, or else by
+    splitting their ``<task>_<key>`` names at the first underscore.
 
     Raises:
         ExportError: a missing file or a dynamic dimension.
@@ -158,6 +182,7 @@ def read_io(path: str | os.PathLike[str]) -> GraphIO:
         raise ExportError(f"{p}: ONNX file not found")
     model = onnx.load(str(p), load_external_data=False)
     init = {t.name for t in model.graph.initializer}
+    owners = _owners(model)
 
     def spec(value: Any, output: bool) -> TensorSpec:
         t = value.type.tensor_type
@@ -168,13 +193,28 @@ def read_io(path: str | os.PathLike[str]) -> GraphIO:
             dims.append(int(d.dim_value))
         dtype = _ELEM_TYPES.get(int(t.elem_type), str(t.elem_type))
         task = key = None
-        if output and "_" in value.name:
+        if output and value.name in owners:
+            task, key = owners[value.name]
+        elif output and "_" in value.name:  # a file without the record: <task>_<key>
             task, key = value.name.split("_", 1)
         return TensorSpec(value.name, tuple(dims), dtype, task, key)
 
     inputs = tuple(spec(v, False) for v in model.graph.input if v.name not in init)
     outputs = tuple(spec(v, True) for v in model.graph.output)
     return GraphIO(inputs, outputs)
+
+
+def _owners(model: Any) -> dict[str, tuple[str, str]]:
+    """``{output name: (task, key)}`` from the file's ``bevmtl_outputs`` record (or ``{}``)."""
+    for prop in model.metadata_props:
+        if prop.key != OWNERS_KEY:
+            continue
+        try:
+            record = json.loads(prop.value)
+            return {str(n): (str(t), str(k)) for n, (t, k) in record.items()}
+        except (ValueError, TypeError, AttributeError):
+            return {}
+    return {}
 
 
 def convert_fp16(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> GraphIO:

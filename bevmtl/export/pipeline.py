@@ -9,18 +9,27 @@
     model_int8_cpu.onnx  INT8 QDQ with uint8 activations (onnxruntime CPU; ``cpu`` target)
     model_<p>.plan       TensorRT engines, only where TensorRT and a CUDA GPU are present
     build_engine.sh      trtexec commands for the Jetson target
-    evaluation.md/.json  every variant on the validation split: IoU, latency, size (Table 3)
-    manifest.json        grid, channels, I/O, classes, versions, hashes, reports
+    evaluation.md/.json  every variant on the validation split: each task's metrics, latency,
+                         size (Table 3)
+    manifest.json        grid, channels, I/O, per-task info (classes, decode), versions,
+                         hashes, reports
 
-Each file is written under a temporary name and renamed, so a reader never sees a partial one.
+The whole export is built in a temporary folder and moved into place only when every check
+passed (the FP32 parity gate above all), ``manifest.json`` last: a failed or interrupted export
+leaves the folder as it was (absent, or the previous complete export), and a folder without a
+manifest is no export to ``bevmtl.export.runtime.open_backend``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
-from collections.abc import Mapping, Sequence
+import re
+import shutil
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,15 +37,23 @@ from typing import Any
 import numpy as np
 import torch
 
-from bevmtl.data.labels import RAW_MOVING, RAW_STATIC
-from bevmtl.export.evaluate import VariantResult, evaluate_variants, format_table, measure_latency
+from bevmtl.export.evaluate import (
+    AGREEMENT,
+    VariantResult,
+    decode_agreement,
+    evaluate_variants,
+    format_table,
+    group_outputs,
+    max_abs_diff,
+    measure_latency,
+)
 from bevmtl.export.graph import DeployableGraph, GraphIO
-from bevmtl.export.manifest import build_manifest, sha256_file, write_manifest
+from bevmtl.export.manifest import MANIFEST_NAME, build_manifest, sha256_file, write_manifest
 from bevmtl.export.onnx import ExportError, convert_fp16, export_onnx
 from bevmtl.export.quantize import CalibrationError, calibration_windows, quantize_int8
 from bevmtl.export.runtime import Backend, OrtBackend, TorchBackend
 from bevmtl.export.target import ExportTarget, build_script
-from bevmtl.fileio import atomic_path, atomic_write_text
+from bevmtl.fileio import atomic_dir, atomic_path, atomic_write_text
 from bevmtl.models.multitask import MultiTaskModel
 
 __all__ = ["ExportOptions", "ExportResult", "export_checkpoint", "export_model"]
@@ -51,8 +68,9 @@ class ExportOptions:
     Args:
         opset / ir_version / exporter: of the ONNX files (see ``bevmtl.export.onnx``).
         parity_split / parity_windows / parity_atol: windows for the PyTorch-vs-onnxruntime
-            check of the FP32 file; the export fails when the max abs logit difference exceeds
-            ``parity_atol`` (``None``: report only).
+            check of the FP32 file: every graph output (each task's raw maps) is compared, and
+            the export fails when the largest max abs difference exceeds ``parity_atol``
+            (``None``: report only).
         calibration_split / calibration_windows: INT8 calibration windows (the training split
             by default), evenly spaced over the split.
         calibrate_method: ``minmax``, ``entropy`` or ``percentile``.
@@ -104,16 +122,14 @@ class ExportResult:
     rows: list[VariantResult] = field(default_factory=list)
 
 
-def _classes(io: GraphIO) -> dict[str, Any]:
-    """Class names and the raw ids written back, per output with a class axis of 2."""
-    out: dict[str, Any] = {}
-    for spec in io.outputs:
-        if spec.task == "motion" and spec.key == "logits" and spec.shape[1] == 2:
-            out[spec.name] = {
-                "classes": ["static", "moving"],
-                "raw_ids": {"static": RAW_STATIC, "moving": RAW_MOVING},
-            }
-    return out
+def _task_records(model: MultiTaskModel, io: GraphIO) -> dict[str, dict[str, Any]]:
+    """Per task, what the manifest records: its graph outputs (key -> output name) and its
+    ``Task.export_info()`` (classes, decode rule, ...)."""
+    records: dict[str, dict[str, Any]] = {}
+    for name, task in model.named_tasks():
+        outputs = {s.key: s.name for s in io.outputs if s.task == name}
+        records[name] = {"outputs": outputs, **task.export_info()}
+    return records
 
 
 def _windows(dataset: Any, limit: int) -> list[np.ndarray]:
@@ -125,22 +141,44 @@ def _size_mb(path: Path) -> float:
 
 
 def _parity(
-    reference: Backend, other: Backend, windows: Sequence[np.ndarray]
-) -> dict[str, float | int]:
-    """Max abs difference per output and moving-mask agreement of ``other`` against
-    ``reference`` over ``windows (T, C, H, W)``."""
-    worst: dict[str, float] = {}
-    agree = cells = 0
-    for w in windows:
-        a, b = reference.run(w), other.run(w)
-        for name in a:
-            worst[name] = max(worst.get(name, 0.0), float(np.abs(a[name] - b[name]).max()))
-            if a[name].ndim == 4 and a[name].shape[1] == 2:
-                agree += int((a[name].argmax(1) == b[name].argmax(1)).sum())
-                cells += a[name][:, 0].size
-    report: dict[str, float | int] = {f"max_abs_diff_{k}": v for k, v in worst.items()}
-    report["max_abs_diff"] = max(worst.values()) if worst else 0.0
-    report["mask_agreement"] = agree / cells if cells else 1.0
+    reference: Backend,
+    other: Backend,
+    windows: Sequence[np.ndarray],
+    io: GraphIO,
+    model: MultiTaskModel,
+) -> dict[str, Any]:
+    """``other`` against ``reference`` over ``windows (T, C, H, W)``, on every graph output.
+
+    Returns:
+        ``max_abs_diff_<output>`` per output (``inf`` for a NaN or a missing output),
+        ``max_abs_diff`` the worst of them and ``worst_output`` its name, ``agreement_<task>``
+        per task (fraction of equal boolean/integer ``Task.decode`` elements, where its decode
+        has any), ``windows``.
+    """
+    tasks = dict(model.named_tasks())
+    worst = {name: 0.0 for name in io.output_names}
+    equal = dict.fromkeys(tasks, 0)
+    total = dict.fromkeys(tasks, 0)
+    with torch.no_grad():
+        for w in windows:
+            a, b = reference.run(w), other.run(w)
+            for name in io.output_names:
+                d = max_abs_diff(a[name], b[name]) if name in b else float("inf")
+                worst[name] = max(worst[name], d)
+            if any(name not in b for name in io.output_names):
+                continue
+            ga, gb = group_outputs(a, io), group_outputs(b, io)
+            for t, task in tasks.items():
+                e, n = decode_agreement(task.decode(gb[t]), task.decode(ga[t]))
+                equal[t] += e
+                total[t] += n
+    report: dict[str, Any] = {f"max_abs_diff_{k}": v for k, v in worst.items()}
+    top = max(worst, key=lambda k: worst[k]) if worst else None
+    report["max_abs_diff"] = worst[top] if top is not None else 0.0
+    report["worst_output"] = top
+    for t in tasks:
+        if total[t]:
+            report[f"{AGREEMENT}_{t}"] = equal[t] / total[t]
     report["windows"] = len(windows)
     return report
 
@@ -167,185 +205,330 @@ def export_model(
 ) -> ExportResult:
     """Export ``model`` for ``target`` into ``out_dir`` (see the module docstring).
 
+    The stages (FP32 graph and its parity gate, the other ONNX variants, the engines, the
+    evaluation, the manifest) build the export in a temporary folder; it becomes ``out_dir``
+    only when every one passed, so a failed export leaves ``out_dir`` as it was: absent, or
+    the previous complete export (see ``_staging``).
+
     Args:
         model: the trained multi-task model (moved to the CPU, in eval mode).
         datamodule: the ``BEVDataModule`` of training: its grid, channels and T fix the graph's
             shapes; its splits give the parity, calibration and evaluation windows.
-        out_dir: the export folder (created).
+        out_dir: the export folder (created, or updated in place: files that are not export
+            artefacts, such as Hydra's ``.hydra/`` or a ``source.ckpt``, are left alone).
         target: the deployment target (default: ``ExportTarget()``, the CPU).
         options: export settings.
         checkpoint: the checkpoint file the weights came from (hashed into the manifest).
         model_config: the model's config, recorded in the manifest.
 
     Raises:
-        ExportError: a failed ONNX check or parity above ``options.parity_atol``.
+        ExportError: a failed ONNX check, parity above ``options.parity_atol``, or an
+            ``out_dir`` that is not a folder.
         CalibrationError: INT8 asked for without calibration windows.
     """
     target = target or ExportTarget()
     opts = options or ExportOptions()
     if not isinstance(model, MultiTaskModel):
         raise ExportError(f"expected a bevmtl MultiTaskModel, got {type(model).__name__}")
-    model = model.cpu().eval()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ExportError(f"out_dir={out}: exists and is not a folder")
+    model = model.cpu().eval()
+    # the samples carry what the tasks score on (boxes of their classes, extra fields)
+    datamodule.request([task.data_request() for _, task in model.named_tasks()])
     encoder = datamodule.encoder
     frame_shape = (int(datamodule.num_frames), encoder.num_channels, *encoder.grid.shape)
     graph = DeployableGraph(model, frame_shape)
-    files: dict[str, Path] = {}
-    variants: dict[str, dict[str, Any]] = {}
-    reports: dict[str, Any] = {"options": opts.to_dict()}
+    # The calibration and parity windows are checked before anything is written.
+    cal_set = _calibration_set(datamodule, target, opts)
+    parity_set = _windows(
+        _dataset(datamodule, opts.parity_split, datamodule.val_split, "parity_split"),
+        opts.parity_windows,
+    )
+    checksum = sha256_file(checkpoint) if checkpoint is not None else None
+    with _staging(out) as folder:
+        work = _Work(folder, opts, {"options": opts.to_dict()}, model)
+        io = _onnx_fp32(work, graph)
+        torch_fp32 = TorchBackend(graph, threads=opts.threads)
+        _parity_gate(work, io, torch_fp32, parity_set, out)
+        _onnx_variants(work, io, target, datamodule, cal_set, torch_fp32, parity_set)
+        trt = _engine_stage(work, io, target, torch_fp32, parity_set, checksum)
+        table, rows = _evaluation_stage(work, datamodule, graph, torch_fp32, trt)
+        manifest = _write(work, io, encoder, checksum, checkpoint, target, model_config)
+    files = {name: out / path.name for name, path in work.files.items()}
+    return ExportResult(out, manifest, files, table, rows)
 
-    def record(precision: str, path: Path, **extra: Any) -> None:
-        files[precision] = path
-        variants[precision] = {
+
+@dataclass
+class _Work:
+    """An export being built: its (temporary) folder and what the stages put in it so far.
+
+    Attributes:
+        folder: where the files are written.
+        opts: the export settings.
+        reports: ``options``, ``parity``, ``quantization``, ``evaluation`` (for the manifest).
+        model: the model exported (its tasks decode the parity windows).
+        files: variant or artefact name -> path in ``folder``.
+        variants: precision -> the manifest's record of its file.
+        ort: precision -> its ONNX file on onnxruntime (CPU).
+    """
+
+    folder: Path
+    opts: ExportOptions
+    reports: dict[str, Any]
+    model: MultiTaskModel
+    files: dict[str, Path] = field(default_factory=dict)
+    variants: dict[str, dict[str, Any]] = field(default_factory=dict)
+    ort: dict[str, Backend] = field(default_factory=dict)
+
+    @property
+    def parity(self) -> dict[str, Any]:
+        """Backend name -> parity report against PyTorch FP32 (``_parity``)."""
+        parity: dict[str, Any] = self.reports.setdefault("parity", {})
+        return parity
+
+    def record(self, precision: str, path: Path, **extra: Any) -> None:
+        """Add the file of variant ``precision`` (hashed and sized for the manifest)."""
+        self.files[precision] = path
+        self.variants[precision] = {
             "file": path.name,
             "sha256": sha256_file(path),
             "size_mb": _size_mb(path),
             **extra,
         }
 
-    # Calibration windows are checked before anything is written.
-    cal_set = None
-    if any(p in target.precisions for p in ("int8", "int8_cpu")):
-        cal_set = _dataset(
-            datamodule, opts.calibration_split, datamodule.train_split, "calibration_split"
+
+#: Names of the files an export writes (``_install`` replaces or removes these, nothing else).
+_ARTEFACT = re.compile(r"model_\w+\.(onnx|plan)|build_engine\.sh|evaluation\.(md|json)")
+
+
+@contextlib.contextmanager
+def _staging(out: Path) -> Iterator[Path]:
+    """A temporary folder to build the export in; it becomes the export in ``out`` when the
+    block ends without an error, and is removed otherwise (``out`` is then untouched).
+
+    A new ``out`` appears whole, by one rename (``atomic_dir``). An existing ``out`` (the Hydra
+    run folder ``bevmtl-export`` writes into by default, the ``ExportCallback``'s folder holding
+    ``source.ckpt``, a previous export, a mount point) is not swapped as a whole, which would
+    drop the files that are not the export's: the export is built in a hidden folder inside
+    it and moved in by ``_install``.
+    """
+    if not out.exists():
+        with atomic_dir(out) as folder:
+            yield folder
+        return
+    folder = Path(tempfile.mkdtemp(prefix=".export.", suffix=".tmp", dir=out))
+    try:
+        yield folder
+        _install(folder, out)
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _install(folder: Path, out: Path) -> None:
+    """Move the export built in ``folder`` into the existing folder ``out``, manifest last.
+
+    The previous manifest is removed first, so that until the new one is in place the folder
+    reads as no export (``ManifestError``), never as a mix of two; the previous export's files
+    that the new one does not have are removed; everything else in ``out`` stays.
+    """
+    names = {p.name for p in folder.iterdir()}
+    (out / MANIFEST_NAME).unlink(missing_ok=True)
+    for name in sorted(names - {MANIFEST_NAME}):
+        os.replace(folder / name, out / name)
+    for old in out.iterdir():
+        if old.name not in names and _ARTEFACT.fullmatch(old.name) and old.is_file():
+            old.unlink()
+    os.replace(folder / MANIFEST_NAME, out / MANIFEST_NAME)
+
+
+def _calibration_set(datamodule: Any, target: ExportTarget, opts: ExportOptions) -> Any:
+    """The INT8 calibration split where the target asks for INT8 (else ``None``), checked."""
+    if not any(p in target.precisions for p in ("int8", "int8_cpu")):
+        return None
+    cal_set = _dataset(
+        datamodule, opts.calibration_split, datamodule.train_split, "calibration_split"
+    )
+    if opts.calibration_windows < 1 or len(cal_set) == 0:
+        raise CalibrationError(
+            f"options.calibration_windows={opts.calibration_windows}, split "
+            f"{opts.calibration_split or datamodule.train_split!r} of data.root="
+            f"{datamodule.root} has {len(cal_set)} windows: INT8 needs training windows "
+            "to calibrate on"
         )
-        if opts.calibration_windows < 1 or len(cal_set) == 0:
-            raise CalibrationError(
-                f"options.calibration_windows={opts.calibration_windows}, split "
-                f"{opts.calibration_split or datamodule.train_split!r} of data.root="
-                f"{datamodule.root} has {len(cal_set)} windows: INT8 needs training windows "
-                "to calibrate on"
+    return cal_set
+
+
+def _onnx_fp32(work: _Work, graph: DeployableGraph) -> GraphIO:
+    """Stage 1, the graph: ``model_fp32.onnx``; returns its inputs and outputs."""
+    opts = work.opts
+    fp32 = work.folder / "model_fp32.onnx"
+    io = export_onnx(graph, fp32, opts.opset, opts.ir_version, opts.exporter)
+    work.record("fp32", fp32, weights="float32", activations="float32")
+    return io
+
+
+def _parity_gate(
+    work: _Work,
+    io: GraphIO,
+    torch_fp32: TorchBackend,
+    windows: Sequence[np.ndarray],
+    out: Path,
+) -> None:
+    """Stage 2: the FP32 file on onnxruntime CPU against PyTorch; above
+    ``options.parity_atol`` the export stops here, before anything reaches ``out``."""
+    opts = work.opts
+    work.ort["fp32"] = OrtBackend(work.files["fp32"], io, threads=opts.threads, precision="fp32")
+    report = _parity(torch_fp32, work.ort["fp32"], windows, io, work.model)
+    work.parity["onnxruntime_fp32"] = report
+    log.info("FP32 ONNX parity (onnxruntime CPU vs PyTorch): %s", report)
+    if windows and opts.parity_atol is not None:
+        worst = float(report["max_abs_diff"])
+        if worst > opts.parity_atol:
+            raise ExportError(
+                f"out_dir={out}: model_fp32.onnx on onnxruntime differs from PyTorch by "
+                f"{worst:.3g} (max abs difference, output {report['worst_output']}) on "
+                f"{len(windows)} windows, above options.parity_atol={opts.parity_atol}; the "
+                "export was not written"
             )
 
-    # FP32 ONNX + parity against PyTorch on onnxruntime CPU.
-    fp32 = out / "model_fp32.onnx"
-    io = export_onnx(graph, fp32, opts.opset, opts.ir_version, opts.exporter)
-    record("fp32", fp32, weights="float32", activations="float32")
-    torch_fp32 = TorchBackend(graph, threads=opts.threads)
-    ort = {"fp32": OrtBackend(fp32, io, threads=opts.threads, precision="fp32")}
-    parity_set = _windows(
-        _dataset(datamodule, opts.parity_split, datamodule.val_split, "parity_split"),
-        opts.parity_windows,
-    )
-    parity = {"onnxruntime_fp32": _parity(torch_fp32, ort["fp32"], parity_set)}
-    reports["parity"] = parity
-    log.info("FP32 ONNX parity (onnxruntime CPU vs PyTorch): %s", parity["onnxruntime_fp32"])
 
+def _onnx_variants(
+    work: _Work,
+    io: GraphIO,
+    target: ExportTarget,
+    datamodule: Any,
+    cal_set: Any,
+    torch_fp32: TorchBackend,
+    windows: Sequence[np.ndarray],
+) -> None:
+    """Stage 3: the FP16 and INT8 QDQ files the target asks for, each checked for parity
+    (reported, not gated)."""
+    opts, folder = work.opts, work.folder
     if "fp16" in target.precisions:
-        fp16 = out / "model_fp16.onnx"
-        convert_fp16(fp32, fp16)
-        record("fp16", fp16, weights="float16", activations="float16 (float32 I/O)")
-        ort["fp16"] = OrtBackend(fp16, io, threads=opts.threads, precision="fp16")
-        parity["onnxruntime_fp16"] = _parity(torch_fp32, ort["fp16"], parity_set)
+        fp16 = folder / "model_fp16.onnx"
+        convert_fp16(work.files["fp32"], fp16)
+        work.record("fp16", fp16, weights="float16", activations="float16 (float32 I/O)")
+        work.ort["fp16"] = OrtBackend(fp16, io, threads=opts.threads, precision="fp16")
+        work.parity["onnxruntime_fp16"] = _parity(
+            torch_fp32, work.ort["fp16"], windows, io, work.model
+        )
 
     int8_kinds = [p for p in ("int8", "int8_cpu") if p in target.precisions]
-    if int8_kinds and cal_set is not None:
-        reports["quantization"] = {}
-        for kind in int8_kinds:
-            path = out / f"model_{kind}.onnx"
-            q = quantize_int8(
-                fp32,
-                path,
-                calibration_windows(cal_set, opts.calibration_windows),
-                io,
-                keep_float=opts.keep_float,
-                per_channel=opts.per_channel,
-                method=opts.calibrate_method,
-                symmetric_activations=kind == "int8",
-                source=f"split {opts.calibration_split or datamodule.train_split!r} of "
-                f"{datamodule.root}",
-            )
-            reports["quantization"][kind] = q.to_dict()
-            record(kind, path, **{"quantization": q.to_dict()})
-            ort[kind] = OrtBackend(path, io, threads=opts.threads, precision=kind)
-            parity[f"onnxruntime_{kind}"] = _parity(torch_fp32, ort[kind], parity_set)
+    if not (int8_kinds and cal_set is not None):
+        return
+    work.reports["quantization"] = {}
+    for kind in int8_kinds:
+        path = folder / f"model_{kind}.onnx"
+        q = quantize_int8(
+            work.files["fp32"],
+            path,
+            calibration_windows(cal_set, opts.calibration_windows),
+            io,
+            keep_float=opts.keep_float,
+            per_channel=opts.per_channel,
+            method=opts.calibrate_method,
+            symmetric_activations=kind == "int8",
+            source=f"split {opts.calibration_split or datamodule.train_split!r} of "
+            f"{datamodule.root}",
+        )
+        work.reports["quantization"][kind] = q.to_dict()
+        work.record(kind, path, **{"quantization": q.to_dict()})
+        work.ort[kind] = OrtBackend(path, io, threads=opts.threads, precision=kind)
+        work.parity[f"onnxruntime_{kind}"] = _parity(
+            torch_fp32, work.ort[kind], windows, io, work.model
+        )
 
-    checksum = sha256_file(checkpoint) if checkpoint is not None else None
+
+def _engine_stage(
+    work: _Work,
+    io: GraphIO,
+    target: ExportTarget,
+    torch_fp32: TorchBackend,
+    windows: Sequence[np.ndarray],
+    checksum: str | None,
+) -> dict[str, Backend]:
+    """Stage 4, for a target with engines: ``build_engine.sh``, and the engines themselves
+    where TensorRT runs here; returns the TensorRT backends built."""
+    if not target.engine:
+        return {}
     header = [
         f"checkpoint sha256 {checksum}" if checksum else "checkpoint: in-memory model",
         "inputs " + ", ".join(f"{s.name} {tuple(s.shape)}" for s in io.inputs),
     ]
-    trt_backends: dict[str, Backend] = {}
-    if target.engine:
-        script = out / "build_engine.sh"
-        onnx_files: dict[str, str] = {
-            p: files[p].name for p in ("fp32", "fp16", "int8") if p in files
-        }
-        with atomic_path(script) as tmp:
-            tmp.write_text(build_script(target, onnx_files, header))
-            tmp.chmod(0o755)
-        files["build_engine.sh"] = script
-        trt_backends = _engines(target, opts, files, variants, io, torch_fp32, parity_set, parity)
+    script = work.folder / "build_engine.sh"
+    onnx_files: dict[str, str] = {
+        p: work.files[p].name for p in ("fp32", "fp16", "int8") if p in work.files
+    }
+    with atomic_path(script) as tmp:
+        tmp.write_text(build_script(target, onnx_files, header))
+        tmp.chmod(0o755)
+    work.files["build_engine.sh"] = script
+    return _engines(
+        target,
+        work.opts,
+        work.files,
+        work.variants,
+        io,
+        torch_fp32,
+        windows,
+        work.parity,
+        work.model,
+    )
 
-    def finish() -> dict[str, Any]:
-        return _write(
-            out,
-            io,
-            encoder,
-            opts,
-            checksum,
-            checkpoint,
-            target,
-            variants,
-            reports,
-            model_config,
-            files,
-        )
 
-    if parity_set and opts.parity_atol is not None:
-        worst = float(parity["onnxruntime_fp32"]["max_abs_diff"])
-        if worst > opts.parity_atol:
-            finish()  # the manifest records the failed parity check
-            raise ExportError(
-                f"{fp32}: onnxruntime differs from PyTorch by {worst:.3g} (max abs logit) on "
-                f"{len(parity_set)} windows, above options.parity_atol={opts.parity_atol}"
-            )
-
-    table, rows = "", list[VariantResult]()
-    if opts.evaluate:
-        table, rows = _evaluate(datamodule, opts, graph, torch_fp32, ort, trt_backends, variants)
-        reports["evaluation"] = [r.to_dict() for r in rows]
-        atomic_write_text(out / "evaluation.md", table + "\n")
-        atomic_write_text(
-            out / "evaluation.json", json.dumps([r.to_dict() for r in rows], indent=2) + "\n"
-        )
-        files["evaluation.md"] = out / "evaluation.md"
-    return ExportResult(out, finish(), files, table, rows)
+def _evaluation_stage(
+    work: _Work,
+    datamodule: Any,
+    graph: DeployableGraph,
+    torch_fp32: TorchBackend,
+    trt: dict[str, Backend],
+) -> tuple[str, list[VariantResult]]:
+    """Stage 5 (``options.evaluate``): every variant scored and timed on the evaluation split,
+    written to ``evaluation.md``/``.json``; returns the table and its rows."""
+    if not work.opts.evaluate:
+        return "", []
+    table, rows = _evaluate(datamodule, work.opts, graph, torch_fp32, work.ort, trt, work.variants)
+    work.reports["evaluation"] = [r.to_dict() for r in rows]
+    atomic_write_text(work.folder / "evaluation.md", table + "\n")
+    atomic_write_text(
+        work.folder / "evaluation.json",
+        json.dumps([r.to_dict() for r in rows], indent=2) + "\n",
+    )
+    work.files["evaluation.md"] = work.folder / "evaluation.md"
+    return table, rows
 
 
 def _write(
-    out: Path,
+    work: _Work,
     io: GraphIO,
     encoder: Any,
-    opts: ExportOptions,
     checksum: str | None,
     checkpoint: Any,
     target: ExportTarget,
-    variants: dict[str, dict[str, Any]],
-    reports: dict[str, Any],
     model_config: Mapping[str, Any] | None,
-    files: dict[str, Path],
 ) -> dict[str, Any]:
+    """Stage 6, the manifest (written last: its presence marks a complete export)."""
     import onnx
 
-    ir = onnx.load(str(files["fp32"]), load_external_data=False).ir_version
+    opts = work.opts
+    ir = onnx.load(str(work.files["fp32"]), load_external_data=False).ir_version
     manifest = build_manifest(
         io=io,
         encoder=encoder,
         num_frames=len(io.inputs),
-        classes=_classes(io),
+        tasks=_task_records(work.model, io),
         opset=opts.opset,
         ir_version=int(ir),
         exporter=opts.exporter,
         checkpoint=str(checkpoint) if checkpoint is not None else None,
         checkpoint_sha256=checksum,
         target=target.to_dict(),
-        variants=variants,
-        reports=reports,
+        variants=work.variants,
+        reports=work.reports,
         model_config=model_config,
     )
-    files["manifest"] = write_manifest(out, manifest)
+    work.files["manifest"] = write_manifest(work.folder, manifest)
     return manifest
 
 
@@ -358,6 +541,7 @@ def _engines(
     reference: Backend,
     windows: Sequence[np.ndarray],
     parity: dict[str, Any],
+    model: MultiTaskModel,
 ) -> dict[str, Backend]:
     """Build and check the engines where TensorRT runs here; otherwise only say why not."""
     from bevmtl.export.tensorrt import TensorRTBackend, build_engine, tensorrt_status
@@ -382,7 +566,7 @@ def _engines(
         variants[p]["engine_built_with"] = why
         files[f"{p}.plan"] = plan
         out[p] = TensorRTBackend(plan, io, precision=p)
-        parity[f"tensorrt_{p}"] = _parity(reference, out[p], windows)
+        parity[f"tensorrt_{p}"] = _parity(reference, out[p], windows, io, model)
     return out
 
 
@@ -395,6 +579,7 @@ def _evaluate(
     trt: dict[str, Backend],
     variants: dict[str, dict[str, Any]],
 ) -> tuple[str, list[VariantResult]]:
+    from bevmtl.data.datamodule import WindowCollate
     from bevmtl.models.profile import fp32_size_mb
 
     dataset = _dataset(datamodule, opts.eval_split, datamodule.val_split, "eval_split")
@@ -416,7 +601,14 @@ def _evaluate(
             name = f"{'FP16' if half else 'FP32'} PyTorch (CUDA)"
             backends[name] = TorchBackend(copy.deepcopy(graph), device="cuda", half=half)
             sizes[name] = sizes["FP32 PyTorch (CPU)"] / (2 if half else 1)
-    scores = evaluate_variants(backends, dataset, limit=opts.eval_windows)
+    scores = evaluate_variants(
+        backends,
+        dataset,
+        graph.model,
+        limit=opts.eval_windows,
+        collate=WindowCollate(datamodule.fields),
+        io=graph.io,
+    )
     frames = dataset[0]["bev"].numpy()
     latency = measure_latency(backends, frames, repeat=opts.latency_repeat)
     rows = [

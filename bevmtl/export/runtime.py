@@ -2,9 +2,13 @@
 
 Every backend has the same call: ``backend.run(frames)`` with ``frames (T, C, H, W) float32``
 (BEV channels in [0, 1], frame t first, past frames compensated into frame t) returns
-``{output name: (1, K, H, W) float32}`` (``motion_logits``). Inputs are checked against the
-graph's static shapes before anything runs, so a window of the wrong grid, channel count or T is
-an ``InputShapeError`` naming the file and the input, not a runtime crash.
+``{output name: (1, K, H, W) float32}``, every task's raw maps named ``<task>_<key>``
+(``bevmtl.export.graph``). Inputs are checked against the graph's static shapes before anything
+runs (``bevmtl.export.io``), so a window of the wrong grid, channel count or T is an
+``InputShapeError`` naming the file and the input, not a runtime crash.
+
+Importing this module loads torch, numpy and the graph description only; onnxruntime is
+imported by ``OrtBackend`` and TensorRT by ``open_backend(..., "tensorrt")`` when used.
 """
 
 from __future__ import annotations
@@ -17,9 +21,9 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from bevmtl.errors import BEVMTLError
 from bevmtl.export.graph import DeployableGraph, GraphIO
-from bevmtl.export.onnx import read_io
+from bevmtl.export.io import InputShapeError, check_feed, check_frames
+from bevmtl.export.onnx import read_io, with_owners
 
 __all__ = [
     "BACKENDS",
@@ -34,10 +38,6 @@ __all__ = [
 BACKENDS: tuple[str, ...] = ("torch", "onnxruntime", "tensorrt")
 
 
-class InputShapeError(BEVMTLError):
-    """A window or graph input whose shape does not match the exported graph."""
-
-
 class Backend(Protocol):
     """What every backend offers (see the module docstring)."""
 
@@ -46,35 +46,6 @@ class Backend(Protocol):
     io: GraphIO
 
     def run(self, frames: Any) -> dict[str, np.ndarray]: ...
-
-
-def check_frames(frames: Any, io: GraphIO, source: str) -> np.ndarray:
-    """``frames`` as a ``(T, C, H, W)`` float32 array, or an ``InputShapeError``.
-
-    Accepts ``(T, C, H, W)`` or ``(1, T, C, H, W)`` (numpy or torch).
-    """
-    arr = frames.detach().cpu().numpy() if isinstance(frames, torch.Tensor) else frames
-    arr = np.ascontiguousarray(arr, dtype=np.float32)
-    want = io.frame_shape
-    if arr.ndim == 5 and arr.shape[0] == 1:
-        arr = arr[0]
-    if arr.shape != want:
-        names = ", ".join(f"{s.name} {tuple(s.shape)}" for s in io.inputs)
-        raise InputShapeError(
-            f"{source}: window of shape {tuple(np.shape(frames))} does not fit the graph: it takes "
-            f"(T, C, H, W) = {want}, i.e. inputs {names}"
-        )
-    return arr
-
-
-def _check_feed(name: str, value: np.ndarray, io: GraphIO, source: str) -> None:
-    specs = {s.name: s for s in io.inputs}
-    if name not in specs:
-        raise InputShapeError(f"{source}: no input named {name!r} (inputs {list(specs)})")
-    if tuple(value.shape) != specs[name].shape:
-        raise InputShapeError(
-            f"{source}: input {name!r} expects shape {specs[name].shape}, got {tuple(value.shape)}"
-        )
 
 
 class TorchBackend:
@@ -162,6 +133,7 @@ class OrtBackend:
                     f"{self.path}: graph inputs {got} differ from the expected {want} "
                     "(an ONNX file of another grid, channel count or T?)"
                 )
+            self.io = with_owners(self.io, expected)
         opts = ort.SessionOptions()
         opts.log_severity_level = 3
         if threads is not None:
@@ -181,7 +153,7 @@ class OrtBackend:
     def run_feeds(self, feeds: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """Run with named inputs ``{"bev_t0": (1, C, H, W), ...}``, each checked first."""
         for name, value in feeds.items():
-            _check_feed(name, np.asarray(value), self.io, str(self.path))
+            check_feed(name, np.asarray(value), self.io, str(self.path))
         missing = [n for n in self.io.input_names if n not in feeds]
         if missing:
             raise InputShapeError(f"{self.path}: missing inputs {missing}")
@@ -209,11 +181,20 @@ def open_backend(
         precision: a variant listed in the manifest (``fp32``, ``fp16``, ``int8``, ``int8_cpu``).
         threads: onnxruntime intra-op threads.
         device: CUDA device for TensorRT.
+
+    Raises:
+        ManifestError: no manifest, an unfinished export (``check_complete``), no such
+            variant, or a variant file that is missing or differs in size or sha256 from the
+            manifest's record (``verified_file``).
     """
-    from bevmtl.export.manifest import ManifestError, io_from_manifest, read_manifest
+    from bevmtl.export.manifest import (
+        ManifestError,
+        io_from_manifest,
+        read_manifest,
+        verified_file,
+    )
 
     manifest = read_manifest(export_dir)
-    root = Path(manifest["_path"]).parent
     variants = manifest["variants"]
     if precision not in variants:
         raise ManifestError(
@@ -222,7 +203,8 @@ def open_backend(
     variant = variants[precision]
     expected = io_from_manifest(manifest)
     if backend == "onnxruntime":
-        return OrtBackend(root / variant["file"], expected, threads=threads, precision=precision)
+        onnx_file = verified_file(manifest, precision, "file")  # there, whole, the same bytes
+        return OrtBackend(onnx_file, expected, threads=threads, precision=precision)
     if backend == "tensorrt":
         from bevmtl.export.tensorrt import TensorRTBackend
 
@@ -232,5 +214,6 @@ def open_backend(
                 f"{manifest['_path']}: the {precision} variant has no TensorRT engine; build it "
                 "on the device with build_engine.sh and pass the .plan to TensorRTBackend"
             )
-        return TensorRTBackend(root / plan, expected, precision=precision, device=device)
+        plan_file = verified_file(manifest, precision, "engine")
+        return TensorRTBackend(plan_file, expected, precision=precision, device=device)
     raise ValueError(f"backend={backend!r}: choose onnxruntime or tensorrt for an export folder")

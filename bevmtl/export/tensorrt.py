@@ -18,8 +18,8 @@ import torch
 
 from bevmtl.errors import BEVMTLError
 from bevmtl.export.graph import GraphIO
+from bevmtl.export.io import InputShapeError, check_frames
 from bevmtl.export.onnx import read_io
-from bevmtl.export.runtime import InputShapeError, check_frames
 from bevmtl.fileio import atomic_write_bytes
 
 __all__ = ["EngineError", "TensorRTBackend", "build_engine", "tensorrt_status"]

@@ -9,38 +9,23 @@ motion task alone needs no backbone (its per-frame encoders are its own), so ``b
 from __future__ import annotations
 
 from collections.abc import Iterator, Mapping
-from typing import Any, Protocol, cast
+from typing import TYPE_CHECKING, Any, cast
 
 import torch
 from torch import nn
 
-__all__ = ["MultiTaskModel", "Task"]
+if TYPE_CHECKING:
+    from bevmtl.tasks.base import Task
 
-
-class Task(Protocol):
-    """What the training system relies on in a task module (DESIGN.md §4)."""
-
-    metrics: Any
-    metrics_on_train: bool
-
-    def __call__(
-        self, features: dict[str, torch.Tensor] | None, batch: Mapping[str, Any]
-    ) -> Any: ...
-
-    def build_targets(self, batch: Mapping[str, Any]) -> dict[str, Any] | None: ...
-
-    def loss(self, outputs: Any, targets: dict[str, Any]) -> dict[str, torch.Tensor]: ...
-
-    def update_metrics(self, stage: str, outputs: Any, targets: dict[str, Any]) -> None: ...
-
-    def decode(self, outputs: Any) -> dict[str, torch.Tensor]: ...
+__all__ = ["MultiTaskModel"]
 
 
 class MultiTaskModel(nn.Module):
     """Backbone + tasks.
 
     Args:
-        tasks: task name -> task module (``build_targets``/``forward``/``loss``/... contract).
+        tasks: task name -> ``bevmtl.tasks.base.Task``; each is bound to the backbone's
+            ``out_channels`` here (``Task.bind``: heads built from ``_partial_`` configs).
         backbone: shared feature extractor applied to the current frame ``bev[:, 0]``
             (``(B, C, H, W) -> dict of feature maps``), or ``None``.
     """
@@ -56,12 +41,22 @@ class MultiTaskModel(nn.Module):
                 "a preset that sets backbone.* keys?)"
             )
         self.backbone = backbone
+        channels: dict[str, int] | None = None
+        if backbone is not None:
+            channels = dict(cast(Mapping[str, int], backbone.out_channels))
+        for name, task in tasks.items():
+            if not callable(getattr(task, "bind", None)):
+                raise TypeError(
+                    f"model.tasks.{name}: {type(task).__name__} is not a bevmtl Task "
+                    "(bevmtl.tasks.base.Task)"
+                )
+            cast("Task", task).bind(channels)  # heads get their input widths from the backbone
         self.tasks = nn.ModuleDict(dict(tasks))
 
     def named_tasks(self) -> Iterator[tuple[str, Task]]:
         """``(name, task)`` pairs, typed by the task contract."""
         for name, task in self.tasks.items():
-            yield name, cast(Task, task)
+            yield name, cast("Task", task)
 
     def forward(self, batch: Mapping[str, Any]) -> dict[str, dict[str, torch.Tensor]]:
         """``batch["bev"]``: ``(B, T, C, H, W)``. Returns each task's raw output dict."""

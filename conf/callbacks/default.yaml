@@ -24,4 +24,3 @@ bev_images:
   _target_: bevmtl.callbacks.BEVImageLogger
   num_windows: 4
   every_n_epochs: 1
-  task: motion

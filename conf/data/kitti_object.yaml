@@ -8,21 +8,17 @@ root: ???
 val_fraction: 0.1
 split_files: null
 num_frames: 3
-grid:
-  _target_: bevmtl.geometry.BEVGrid
-  x_range: [0.0, 48.0]
-  y_range: [-16.0, 16.0]
-  z_range: [-2.73, 1.27]
-  resolution: 0.1
+# grid: data.grid, set by the grid group (conf/grid: paper, small)
 stride: 32
 channels: [max_height, max_intensity, log_density]
 batch_size: 4
 num_workers: 0
+seed: ${oc.select:seed,0}
 pin_memory: false
 cache: false
 cache_dir: null
 augment: null
 augment_splits: [train]
-box_classes: ${oc.select:tasks.detection.classes,null}
+box_classes: null
 box_source: files
 min_box_points: 5

@@ -8,12 +8,7 @@ defaults:
   - _self_
 
 _target_: bevmtl.data.mixed.MixedDataModule
-grid:
-  _target_: bevmtl.geometry.BEVGrid
-  x_range: [0.0, 48.0]
-  y_range: [-16.0, 16.0]
-  z_range: [-2.73, 1.27]
-  resolution: 0.1
+# grid: data.grid, set by the grid group (conf/grid: paper, small); every source takes it
 channels: [max_height, max_intensity, log_density]
 num_frames: 3
 sources:
@@ -32,7 +27,7 @@ epoch_size: null
 batch_size: 4
 num_workers: 0
 pin_memory: false
-seed: ${seed}
+seed: ${oc.select:seed,0}   # bevmtl-eval and bevmtl-export have no top-level seed
 # given to the sources when set (presets set them): see MixedDataModule
 augment: null
 min_moving_points: null

@@ -15,12 +15,7 @@ train_split: train
 val_split: val
 test_split: test
 num_frames: 3
-grid:
-  _target_: bevmtl.geometry.BEVGrid
-  x_range: [0.0, 48.0]
-  y_range: [-16.0, 16.0]
-  z_range: [-2.73, 1.27]
-  resolution: 0.1
+# grid: data.grid, set by the grid group (conf/grid: paper, small)
 stride: 32
 channels: [max_height, max_intensity, log_density]
 label_rule: any
@@ -29,6 +24,8 @@ min_moving_points: 20
 poses_file: poses.txt
 batch_size: 4
 num_workers: 0
+# the training order and augmentation draws are functions of (seed, epoch, sample)
+seed: ${oc.select:seed,0}
 pin_memory: false
 cache: false
 cache_dir: null
@@ -38,9 +35,9 @@ augment: null
 augment_splits: [train]
 # the frame filter counts moving points after augmentation (false: on the raw labels, before)
 filter_after_augment: true
-# detection labels: the classes of the detection task when it is selected (else none), from
-# the boxes files (synthetic), else fitted to instances (SemanticKITTI); objects with fewer
-# points in frame t are left out
-box_classes: ${oc.select:tasks.detection.classes,null}
+# detection labels: boxes of the classes a task asks for (Task.data_request; box_classes adds
+# classes by hand), from the boxes files (synthetic), else fitted to instances
+# (SemanticKITTI); objects with fewer points in frame t are left out
+box_classes: null
 box_source: auto
 min_box_points: 5

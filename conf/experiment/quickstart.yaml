@@ -12,6 +12,7 @@
 # - Lovasz-softmax added to the weighted cross-entropy.
 defaults:
   - override /data: synthetic
+  - override /grid: small   # 25.6 m x 19.2 m at 0.2 m: 128 x 96 cells
   - override /task: [motion]
   - override /loss@tasks.motion.losses: wce_lovasz
   - override /backbone: none
@@ -24,10 +25,6 @@ tasks:
       encoder_widths: [16, 32, 64]
       joint_widths: [48, 96, 128, 192]
 data:
-  grid:
-    x_range: [0.0, 25.6]
-    y_range: [-9.6, 9.6]
-    resolution: 0.2
   min_moving_points: 0
   batch_size: 4
   cache: true

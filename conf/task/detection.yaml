@@ -1,12 +1,12 @@
 # @package tasks.detection
 # BEVDetNet keypoint detection on the shared backbone's stride-1 features (needs a backbone:
-# backbone=bevdetnet, set by experiment=bevdetnet / multitask). The data configs read
-# tasks.detection.classes to put boxes of these classes into the samples.
+# backbone=bevdetnet, set by experiment=bevdetnet / multitask). The task asks the data module
+# for boxes of these classes (Task.data_request).
 _target_: bevmtl.tasks.KeypointDetectionTask
+# a factory (_partial_): the task gives it the backbone's stride-1 width and len(classes)
 head:
   _target_: bevmtl.heads.KeypointHead
-  in_channels: ${last_or:${backbone.decoder_widths},${backbone.stem_channels}}
-  num_classes: ${len:${tasks.detection.classes}}
+  _partial_: true
   hidden_channels: 64
   num_yaw_bins: 8
   prior_prob: 0.01

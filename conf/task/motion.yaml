@@ -5,8 +5,10 @@ defaults:
   - _self_
 
 _target_: bevmtl.tasks.MotionSegTask
+# a factory (_partial_): with a shared backbone the task gives it the backbone's enc1..enc3 widths
 head:
   _target_: bevmtl.heads.MotionSegHead
+  _partial_: true
   in_channels: ${len:${data.channels}}
   num_frames: ${data.num_frames}
   encoder_widths: [8, 16, 32]
@@ -17,9 +19,8 @@ head:
   residual: mul
   single_encoder: false
   joint_features: true
-  # with a shared backbone, its enc1..enc3 are the current frame's encoder (widths from it)
-  current_channels: ${take:${oc.select:backbone.widths,null},3}
   prior_prob: 0.02
 loss_weights: null
-use_backbone_encoder: ${not_null:${backbone}}
+# auto: the backbone's enc1..enc3 are the current frame's encoder when there is a backbone
+use_backbone_encoder: auto
 metrics_on_train: true

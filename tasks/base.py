@@ -1,0 +1,284 @@
+"""The Task contract: everything training, evaluation, export, streaming and pictures need.
+
+A task is an ``nn.Module`` that owns one head on the shared backbone, its targets, loss terms,
+metrics and decoding. The framework reaches a task only through the methods below (no
+``getattr`` for optional hooks, no task names in framework code), so a task may live in another
+installed package (a plugin; see the README's "Writing a task plugin").
+
+Shapes: ``B`` samples, ``T`` frames, ``C`` BEV channels, ``H x W`` cells of the grid (rows along
+x, columns along y; DESIGN.md §2), ``N`` points of frame t.
+
+Training (``bevmtl.training.BEVMTLModule``), per step and task:
+
+1. ``targets = task.build_targets(batch)``: ``None`` when no sample of the batch carries this
+   task's labels (then: no loss, no metric).
+2. ``outputs = task(features, batch)``: raw maps ``dict[str, (B, ., H', W')]`` (logits) from the
+   backbone's named features (``None`` without a backbone) and the batch (``bev (B, T, C, H,
+   W)``).
+3. ``task.loss(outputs, targets) -> {"loss_<term>": scalar}``, summed and weighted by the module.
+4. ``task.update(task.metrics_for(stage), outputs, targets)``; at the end of each epoch the
+   module logs ``task.summarize(task.metrics_for(stage))`` as ``<stage>/<task>/<name>``.
+
+Before fitting, ``task.prepare_fit(datamodule)`` may read statistics of the training data
+(class frequencies for a weighted loss). ``task.data_request()`` tells the data module which
+labels the samples must carry (boxes of some classes, extra per-sample fields computed in the
+data workers by a picklable ``SampleFields``).
+
+Deployment and pictures use one decoding path, the torch-only ``decode``:
+
+* ``decode(outputs) -> dict[str, (B, ...)]`` (batched; training metrics use it too);
+* ``point_outputs(decoded, cells)``: per-point values of one sample back-projected from its
+  cells (``cells (N,)`` flat cell index, ``-1`` outside the grid);
+* ``write_predictions(decoded, points, meta, root)``: prediction files of one sample;
+* ``draw(decoded, sample)``: picture panels (and boxes) of one sample, its labels alone when
+  ``decoded`` is None;
+* ``export_info()``: what a deployment manifest records of the task (classes, decode rule);
+* ``report_masks(decoded, batch, b)``: a binary per-frame confusion for the evaluation report.
+
+``decoded`` there is one sample's slice of ``decode``'s output (``one_sample``).
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from torch import Tensor, nn
+from torchmetrics import MetricCollection
+
+from bevmtl.data.requests import DataRequest, SampleFields
+
+__all__ = [
+    "STAGES",
+    "DataRequest",
+    "Drawing",
+    "Panel",
+    "SampleFields",
+    "StageMetrics",
+    "Task",
+    "one_sample",
+]
+
+#: Stages that get their own metric collection.
+STAGES: tuple[str, ...] = ("train", "val", "test")
+
+#: A picture panel: a title and an ``(H, W, 3) uint8`` RGB image in grid orientation (rows along
+#: x, columns along y; ``bevmtl.viz`` turns it forward-up).
+Panel = tuple[str, npt.NDArray[np.uint8]]
+
+
+@dataclass
+class Drawing:
+    """What a task draws of one sample: panels, and boxes to outline on every panel.
+
+    Attributes:
+        panels: ``(title, (H, W, 3) uint8)`` images on the grid.
+        boxes: name -> ``(K, 7)`` boxes x, y, z, l, w, h, yaw (LiDAR frame of frame t, metres,
+            radians).
+    """
+
+    panels: list[Panel] = field(default_factory=list)
+    boxes: dict[str, npt.NDArray[np.float64]] = field(default_factory=dict)
+
+
+class StageMetrics(nn.ModuleDict):
+    """``nn.ModuleDict`` stage -> ``MetricCollection``, indexed by stage name.
+
+    ``nn.Module.train`` is a method, so a plain ``ModuleDict`` refuses the key ``"train"``; the
+    collections are registered as ``<stage>_metrics`` and read back as ``metrics["train"]``.
+    """
+
+    _SUFFIX = "_metrics"
+
+    def __init__(self, collections: Mapping[str, MetricCollection]) -> None:
+        super().__init__()
+        for stage, collection in collections.items():
+            self[stage] = collection
+
+    def __getitem__(self, stage: str) -> MetricCollection:
+        try:
+            return self._modules[stage + self._SUFFIX]  # type: ignore[return-value]
+        except KeyError:
+            raise KeyError(f"no metrics for stage {stage!r}; stages: {list(self)}") from None
+
+    def __setitem__(self, stage: str, module: nn.Module) -> None:
+        self.add_module(stage + self._SUFFIX, module)
+
+    def __delitem__(self, stage: str) -> None:
+        del self._modules[stage + self._SUFFIX]
+
+    def __contains__(self, stage: object) -> bool:
+        return isinstance(stage, str) and stage + self._SUFFIX in self._modules
+
+    def __iter__(self) -> Iterator[str]:
+        return iter([k.removesuffix(self._SUFFIX) for k in self._modules])
+
+    def keys(self) -> list[str]:  # type: ignore[override]
+        return list(self)
+
+    def items(self) -> list[tuple[str, MetricCollection]]:  # type: ignore[override]
+        return [(stage, self[stage]) for stage in self]
+
+    def values(self) -> list[MetricCollection]:  # type: ignore[override]
+        return [self[stage] for stage in self]
+
+
+def one_sample(decoded: Mapping[str, Tensor], b: int) -> dict[str, Tensor]:
+    """Sample ``b``'s slice of a batched ``decode`` output (every value indexed on dim 0)."""
+    return {k: v[b] for k, v in decoded.items()}
+
+
+class Task(nn.Module, abc.ABC):
+    """Base class of every task (see the module docstring for the call order).
+
+    Args:
+        metrics_on_train: whether training updates the ``train`` metrics (off where they cost
+            a decode per step, e.g. detection AP).
+
+    The per-stage metric collections (``metrics_for(stage)``, each a ``metric_set()``) are made
+    on first use, on the device of the task's parameters, so a subclass may build what its
+    ``metric_set`` reads (classes, thresholds) anywhere in its ``__init__``. Metric states are
+    not part of the ``state_dict``.
+    """
+
+    def __init__(self, metrics_on_train: bool = True) -> None:
+        super().__init__()
+        self.metrics_on_train = bool(metrics_on_train)
+
+    # ------------------------------------------------------------------ construction
+
+    def bind(self, backbone_channels: Mapping[str, int] | None) -> None:
+        """Build what depends on the shared backbone, once, before any forward: typically the
+        head from a ``_partial_`` config with its input widths from ``backbone_channels`` (the
+        backbone's ``out_channels``, ``None`` without a backbone). ``MultiTaskModel`` calls it.
+        Default: nothing (the head was built whole)."""
+
+    @staticmethod
+    def make_head(head: nn.Module | Callable[..., nn.Module], **derived: Any) -> nn.Module:
+        """``head`` itself when it is a module, else ``head(**derived)`` (a head factory, e.g. a
+        Hydra ``_partial_`` config; the keywords it was given win over ``derived``)."""
+        if isinstance(head, nn.Module):
+            return head
+        if not callable(head):
+            raise TypeError(f"head must be an nn.Module or a factory of one, got {head!r}")
+        given = dict(getattr(head, "keywords", {}) or {})
+        built = head(**{k: v for k, v in derived.items() if given.get(k) is None})
+        if not isinstance(built, nn.Module):
+            raise TypeError(f"the head factory returned {type(built).__name__}, not an nn.Module")
+        return built
+
+    # ------------------------------------------------------------------ training
+
+    @abc.abstractmethod
+    def build_targets(self, batch: Mapping[str, Any]) -> dict[str, Any] | None:
+        """This task's targets of a collated batch, or ``None`` when it has none of its labels."""
+
+    @abc.abstractmethod
+    def forward(
+        self, features: Mapping[str, Tensor] | None, batch: Mapping[str, Any]
+    ) -> dict[str, Tensor]:
+        """Raw output maps from the backbone's named ``features`` and the ``batch``."""
+
+    @abc.abstractmethod
+    def loss(self, outputs: Mapping[str, Tensor], targets: Mapping[str, Any]) -> dict[str, Tensor]:
+        """Weighted loss terms ``{"loss_<term>": scalar}``; their sum is the task's loss."""
+
+    @abc.abstractmethod
+    def decode(self, outputs: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        """Predictions of a batch of raw outputs (torch only; the one decoding path)."""
+
+    # ------------------------------------------------------------------ metrics
+
+    @abc.abstractmethod
+    def metric_set(self) -> MetricCollection:
+        """A fresh collection of this task's metrics (training stages and export evaluation)."""
+
+    @abc.abstractmethod
+    def update(
+        self, metrics: MetricCollection, outputs: Mapping[str, Tensor], targets: Mapping[str, Any]
+    ) -> None:
+        """Accumulate one batch's raw ``outputs`` against its ``targets`` into ``metrics``."""
+
+    def summarize(self, metrics: MetricCollection) -> dict[str, Tensor]:
+        """Scalar figures of ``metrics``: each metric's value under its name, or the items of a
+        dict-valued metric under their own keys. Synchronises across DDP ranks (a collective)."""
+        out: dict[str, Tensor] = {}
+        for name, metric in metrics.items():
+            value = metric.compute()
+            if isinstance(value, Mapping):
+                out.update({str(k): torch.as_tensor(v) for k, v in value.items()})
+            else:
+                out[name] = torch.as_tensor(value)
+        return out
+
+    @property
+    def metrics(self) -> StageMetrics:
+        """``StageMetrics`` stage -> this task's ``metric_set()`` (made on first use)."""
+        if "stage_metrics" not in self._modules:
+            made = StageMetrics({stage: self.metric_set() for stage in STAGES})
+            param = next(self.parameters(), None)
+            if param is not None:
+                made.to(param.device)
+            self.add_module("stage_metrics", made)
+        stage_metrics = self._modules["stage_metrics"]
+        assert isinstance(stage_metrics, StageMetrics)
+        return stage_metrics
+
+    def metrics_for(self, stage: str) -> MetricCollection:
+        """The collection of ``stage`` (``train``, ``val`` or ``test``)."""
+        return self.metrics[stage]
+
+    def update_metrics(
+        self, stage: str, outputs: Mapping[str, Tensor], targets: Mapping[str, Any] | None
+    ) -> None:
+        """``update`` of the stage's collection; a no-op without targets."""
+        if targets is not None:
+            self.update(self.metrics_for(stage), outputs, targets)
+
+    # ------------------------------------------------------------------ data
+
+    def data_request(self) -> DataRequest:
+        """Labels the samples must carry for this task (default: nothing beyond the batch)."""
+        return DataRequest()
+
+    def prepare_fit(self, datamodule: Any) -> None:
+        """Read statistics of the training data before fitting (default: nothing)."""
+
+    # ------------------------------------------------------------------ deployment
+
+    def point_outputs(self, decoded: Mapping[str, Tensor], cells: Tensor) -> dict[str, Tensor]:
+        """Per-point values ``{key: (N, ...)}`` of one decoded sample (default: none)."""
+        return {}
+
+    def write_predictions(
+        self,
+        decoded: Mapping[str, Tensor],
+        points: Mapping[str, Tensor],
+        meta: Mapping[str, Any],
+        root: Path,
+    ) -> list[Path]:
+        """Write one sample's prediction files under ``root`` (``meta``: sequence, frame, ...);
+        returns the paths written (default: none)."""
+        return []
+
+    def draw(self, decoded: Mapping[str, Tensor] | None, sample: Mapping[str, Any]) -> Drawing:
+        """Pictures of one sample: its labels, and with ``decoded`` the prediction (default:
+        nothing)."""
+        return Drawing()
+
+    def report_masks(
+        self, decoded: Mapping[str, Tensor], batch: Mapping[str, Any], b: int
+    ) -> tuple[Tensor, Tensor] | None:
+        """``(predicted positive mask (H, W) bool, labels (H, W) 0/1/255)`` of sample ``b`` for
+        the per-frame evaluation report (``bevmtl.report``), or None (default: no report)."""
+        return None
+
+    def export_info(self) -> dict[str, Any]:
+        """What a deployment manifest records of this task (classes, decode rule)."""
+        return {}
