@@ -1,6 +1,6 @@
 # bevmtl-eval: score a checkpoint on a split, write official .label predictions and a metrics
-# table. The data config is composed as for training (pass the same data overrides); grid,
-# channels and T must match the checkpoint's.
+# table. The data config is composed as for training (data=..., data.root=...); the grid,
+# channels, T and label rule are taken from the checkpoint.
 defaults:
   - paths: default
   - data: synthetic
@@ -10,6 +10,7 @@ defaults:
   - _self_
 
 task_name: eval
+deterministic: false   # read by the trainer config
 ckpt_path: ???
 # extra _target_ names the checkpoint's stored model config may build, beyond bevmtl's own
 # layers and installed plugins' declared ones (bevmtl.checkpoint): only for files you trust

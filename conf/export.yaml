@@ -1,7 +1,7 @@
 # bevmtl-export: turn a checkpoint into what a deployment target needs (ONNX + parity report,
 # FP16 and INT8 QDQ variants, TensorRT engines where TensorRT runs, build_engine.sh for a Jetson,
 # manifest.json, every variant scored on the validation split). The data config is composed as
-# for training (pass the same data overrides); grid, channels and T must match the checkpoint's.
+# for training (data=..., data.root=...); the grid, channels, T and label rule are the checkpoint's.
 #   bevmtl-export ckpt_path=outputs/train/<run>/checkpoints/best-epoch011.ckpt export=jetson_orin
 defaults:
   - paths: default

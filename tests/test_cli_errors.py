@@ -344,8 +344,9 @@ def case_grid_zero_resolution(c: Ctx) -> Case:
 @case
 def case_grid_not_divisible_by_stride(c: Ctx) -> Case:
     root = data_root(c.tmp)
-    args = eval_args(root, c.ckpt, "data.grid.x_range=[0.0,10.0]", "data.grid.resolution=0.1")
-    return Case("eval", args, ("stride",), EVAL_OUT)
+    # through training: evaluation takes the checkpoint's grid, whatever the command line says
+    args = train_args(root, "data.grid.x_range=[0.0,10.0]", "data.grid.resolution=0.1")
+    return Case("train", args, ("stride",), TRAIN_OUT)
 
 
 # ----------------------------------------------------------------------------- checkpoints

@@ -401,7 +401,8 @@ def test_streaming_reports_dropped_points_and_refuses_a_scan_with_none_finite(
     pts[:3, 3] = np.nan
     first = seg.step(pts, lidar_pose(0))
     assert first.dropped == 3
-    assert first.points["motion"]["moving"].tolist() == [False] * 3 + [True] * 17  # occupied cells are "moving"
+    moving = first.points["motion"]["moving"].tolist()
+    assert moving == [False] * 3 + [True] * 17  # occupied cells are "moving"
     for scan, needle in ((np.full((20, 4), np.nan), "no finite point"), (pts[:0], "no point")):
         with pytest.raises(DataError, match=needle):
             seg.step(scan, lidar_pose(1))

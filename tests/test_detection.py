@@ -355,9 +355,11 @@ def test_kitti_object_windows_have_boxes_and_no_motion(
 ) -> None:
     from bevmtl.config import build
     from bevmtl.data.boxes import read_boxes
+    from bevmtl.data.requests import DataRequest
 
     cfg = mixed_cfg(kitti_root / "out")
     data = build(cfg.data)
+    data.request([DataRequest(box_classes=("car", "pedestrian", "cyclist"))])  # as a task asks
     data.setup("fit")
     kitti = data.sources["kitti_object"]
     val = kitti.datasets["val"]

@@ -558,3 +558,132 @@ def test_open_backend_refuses_missing_or_changed_variant_files(
     outside["variants"]["fp32"]["file"] = "../model_fp32.onnx"
     path.write_text(json.dumps(outside))
     refused("is not the name of a file in the export folder")
+
+
+def test_evaluation_figures_are_the_task_metrics(
+    exported: Any, tiny_root: Path, tiny_datamodule: Any
+) -> None:
+    """The table's motion figures are what the motion task's metrics give for the PyTorch
+    model's argmax on every validation window (the evaluation goes through the Task contract)."""
+    from bevmtl.checkpoint import load_model
+    from bevmtl.tasks.motion import MovingIoU, PointMovingIoU
+
+    model, _ = load_model(exported.manifest["checkpoint"])
+    iou, skip, point = MovingIoU(), MovingIoU(skip_empty_frames=True), PointMovingIoU()
+    for sample in _val_windows(tiny_datamodule(tiny_root)):
+        with torch.no_grad():
+            logits = model({"bev": sample["bev"][None]})["motion"]["logits"]
+        iou.update(logits, sample["motion"][None])
+        skip.update(logits, sample["motion"][None])
+        point.update(logits, [sample["point_cells"]], [sample["point_motion"]])
+    row = {r.name: r for r in exported.rows}["FP32 PyTorch (CPU)"]
+    assert row.windows == 6 and row.metrics["windows"] == 6
+    assert row.metrics["motion/bev_iou"] == pytest.approx(float(iou.compute()), abs=1e-6)
+    assert row.metrics["motion/bev_iou_skip_empty"] == pytest.approx(float(skip.compute()))
+    assert row.metrics["motion/point_iou"] == pytest.approx(float(point.compute()), abs=1e-6)
+    assert row.metrics["motion/agreement"] == 1.0 and row.metrics["motion/max_abs_diff"] == 0.0
+    header = exported.table.splitlines()[2]
+    for column in ("motion/bev_iou", "Δ motion/bev_iou (points)", "motion/agreement"):
+        assert f"| {column} |" in header
+    # the FP16 and INT8 files keep the record of each output's task and key
+    from bevmtl.export.onnx import read_io
+
+    for precision in ("fp16", "int8", "int8_cpu"):
+        (spec,) = read_io(exported.files[precision]).outputs
+        assert (spec.name, spec.task, spec.key) == ("motion_logits", "motion", "logits")
+
+
+# ----------------------------------------------------------------------------- multi-task export
+
+
+@pytest.fixture(scope="module")
+def multitask(tiny_root: Path, compose_cfg: Any, tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """``(model, data)``: an untrained tiny multi-task model (the shared backbone with the
+    detection and motion heads) and its data module, from ``experiment=multitask``."""
+    from conftest import TINY_TRAIN
+
+    from bevmtl.config import build
+
+    cfg = compose_cfg(
+        "train",
+        [
+            "experiment=multitask",
+            f"data.root={tiny_root}",
+            *TINY_TRAIN,
+            "data.cache=false",
+            "backbone.widths=[8,8,16,16,16]",
+            "tasks.detection.head.hidden_channels=8",
+        ],
+        tmp_path_factory.mktemp("multitask"),
+    )
+    torch.manual_seed(0)
+    return build(cfg.model).eval(), build(cfg.data)
+
+
+def test_multitask_export_scores_every_task(multitask: Any, tmp_path: Path) -> None:
+    from bevmtl.export import ExportOptions, ExportTarget, export_model
+
+    model, data = multitask
+    options = ExportOptions(parity_windows=2, eval_windows=3, latency_repeat=1, threads=1)
+    result = export_model(
+        model, data, tmp_path / "export", ExportTarget(precisions=("fp32",)), options
+    )
+    rows = {r.name: r.metrics for r in result.rows}
+    assert list(rows) == ["FP32 PyTorch (CPU)", "FP32 onnxruntime (CPU)"]
+    ref, ort = rows["FP32 PyTorch (CPU)"], rows["FP32 onnxruntime (CPU)"]
+    for key in ("motion/bev_iou", "motion/point_iou", "detection/map_2.0m", "detection/map_iou0.7"):
+        assert 0.0 <= ref[key] <= 1.0 and 0.0 <= ort[key] <= 1.0, key
+    assert ort["motion/bev_iou"] == pytest.approx(ref["motion/bev_iou"], abs=1e-3)
+    assert ref["motion/agreement"] == ref["detection/agreement"] == 1.0
+    assert ort["motion/agreement"] >= 0.99 and 0.0 <= ort["detection/agreement"] <= 1.0
+    assert ort["detection/max_abs_diff"] <= 1e-4 and ref["windows"] == 3
+    header = result.table.splitlines()[2]
+    for column in ("motion/bev_iou", "detection/map_2.0m", "detection/agreement"):
+        assert f"| {column} |" in header
+    assert header.index("| detection/") < header.index("| motion/")  # the model's task order
+    m = result.manifest
+    assert list(m["tasks"]) == ["detection", "motion"]
+    assert m["tasks"]["detection"]["classes"] == ["car", "pedestrian", "cyclist"]
+    assert m["tasks"]["detection"]["outputs"]["heatmap"] == "detection_heatmap"
+    assert m["tasks"]["motion"]["outputs"] == {"logits": "motion_logits"}
+    assert {(o["task"], o["key"]) for o in m["outputs"]} >= {
+        ("detection", "yaw_res"),
+        ("motion", "logits"),
+    }
+    parity = m["reports"]["parity"]["onnxruntime_fp32"]
+    names = [o["name"] for o in m["outputs"]]
+    assert sorted(k for k in parity if k.startswith("max_abs_diff_")) == sorted(
+        f"max_abs_diff_{n}" for n in names
+    )
+    assert parity["max_abs_diff"] == max(parity[f"max_abs_diff_{n}"] for n in names) <= 1e-4
+    assert {"agreement_detection", "agreement_motion"} <= set(parity)
+
+
+@pytest.mark.parametrize("corrupt", ["offset", "nan"])
+def test_parity_gate_catches_a_corrupted_detection_output(
+    multitask: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, corrupt: str
+) -> None:
+    """Every graph output is gated, not only the motion logits: onnxruntime answering a detection
+    output slightly off (or NaN) stops the export."""
+    import bevmtl.export.pipeline as pipeline
+    from bevmtl.export import ExportError, ExportOptions, ExportTarget, export_model
+
+    class Tampered(pipeline.OrtBackend):
+        def run(self, frames: Any) -> dict[str, np.ndarray]:
+            out = super().run(frames)
+            z = out["detection_z"].copy()
+            if corrupt == "nan":
+                z[0, 0, 0, 0] = np.nan
+            else:
+                z += 1e-2
+            return {**out, "detection_z": z}
+
+    monkeypatch.setattr(pipeline, "OrtBackend", Tampered)
+    model, data = multitask
+    options = ExportOptions(parity_windows=2, evaluate=False, threads=1)
+    shown = "inf" if corrupt == "nan" else r"0\.01"
+    with pytest.raises(
+        ExportError, match=rf"by {shown} \(max abs difference, output detection_z\)"
+    ):
+        export_model(model, data, tmp_path / "out", ExportTarget(precisions=("fp32",)), options)
+    assert not (tmp_path / "out").exists()

@@ -171,3 +171,178 @@ def test_callback_logs_validation_images_to_tensorboard(
     assert len(tags) == 4 and all(t.startswith("val/motion/bev_01_") for t in tags)
     image = events.Images(tags[0])[0]
     assert image.height >= 256 and image.width > image.height
+
+
+# ----------------------------------------------------------------------------- every task draws
+
+
+@pytest.fixture(scope="module")
+def task_models(
+    tiny_root: Path, compose_cfg: Any, tmp_path_factory: pytest.TempPathFactory
+) -> dict[str, Any]:
+    """Untrained tiny models, name -> ``(model, cfg)``: motion segmentation alone (no
+    backbone), detection alone (BEVDetNet, every top-3 peak a detection) and both on one
+    backbone (``experiment=multitask``)."""
+    from conftest import TINY_TRAIN
+
+    from bevmtl.config import build
+
+    out = tmp_path_factory.mktemp("task_models")
+    no_motion = [o for o in TINY_TRAIN if not o.startswith("tasks.motion")]
+    small = [
+        "data.cache=false",
+        "backbone.widths=[8,8,16,16,16]",
+        "tasks.detection.head.hidden_channels=8",
+        "tasks.detection.score_threshold=0.0",
+        "tasks.detection.top_k=3",
+    ]
+    root = f"data.root={tiny_root}"
+    cfgs = {
+        "motion": compose_cfg("train", [root, *TINY_TRAIN], out),
+        "detection": compose_cfg("train", ["experiment=bevdetnet", root, *no_motion, *small], out),
+        "multitask": compose_cfg("train", ["experiment=multitask", root, *TINY_TRAIN, *small], out),
+    }
+    models = {}
+    for name, cfg in cfgs.items():
+        torch.manual_seed(0)
+        models[name] = (build(cfg.model).eval(), cfg)
+    return models
+
+
+def _val_set(model: Any, cfg: Any) -> Any:
+    from bevmtl.config import build
+
+    dm = build(cfg.data)
+    if model is not None:
+        dm.request([task.data_request() for _, task in model.named_tasks()])
+    return dm, dm.dataset("val")
+
+
+def test_fig1_draws_every_task_through_its_drawing(task_models: dict[str, Any]) -> None:
+    from bevmtl.cli.viz import _figure
+
+    frames = "frames t, t-1, t-2 (T=3)"
+    errors = "errors: TP green, FP red, FN blue"
+    expected = {
+        "motion": [frames, "ground truth", "prediction", errors],
+        "detection": [frames],  # its drawing is boxes only
+        "multitask": [frames, "motion: ground truth", "motion: prediction", f"motion: {errors}"],
+    }
+    for name, (model, cfg) in task_models.items():
+        dm, ds = _val_set(model, cfg)
+        panels, boxes = _figure(model, ds, ds[1], dm.grid)
+        assert [title for title, _ in panels] == expected[name], name
+        assert all(img.shape == (64, 64, 3) and img.dtype == np.uint8 for _, img in panels)
+        assert "ground truth" in boxes, name  # the sequence's boxes/
+        if name == "motion":
+            assert set(boxes) == {"ground truth"}
+        else:
+            assert boxes["predicted"].shape == (3, 7), name
+    # without a checkpoint: the frames and the sample's 0/1/255 label maps, and the boxes
+    _, cfg = task_models["motion"]
+    dm, ds = _val_set(None, cfg)
+    panels, boxes = _figure(None, ds, ds[1], dm.grid)
+    assert [title for title, _ in panels] == [frames, "labels: motion"]
+    assert set(boxes) == {"ground truth"}
+
+
+def test_outline_boxes_forward_up() -> None:
+    from bevmtl.geometry import BEVGrid
+    from bevmtl.pictures import BOX_COLOURS, outline_boxes
+
+    grid = BEVGrid(x_range=(0, 0.6), y_range=(-0.2, 0.2), resolution=0.1)  # 6 x 4 cells
+    image = np.zeros((6, 4, 3), np.uint8)
+    box = np.array([[0.33, 0.03, 0.0, 0.4, 0.2, 0.2, 0.0]])  # x 0.13..0.53, y -0.07..0.13
+    out = outline_boxes(image, {"predicted": box}, grid)
+    drawn = (out == BOX_COLOURS["predicted"]).all(axis=2)
+    ring = np.zeros((6, 4), bool)
+    ring[0:5, 0:3] = True  # image rows: x 0.6 down; columns: y 0.2 down (forward up, +y left)
+    ring[1:4, 1] = False
+    np.testing.assert_array_equal(drawn, ring)
+    assert not image.any()  # a copy
+    assert outline_boxes(image, {"predicted": box[:0]}, grid) is image
+
+
+def test_viz_and_gif_of_a_detection_only_checkpoint(
+    task_models: dict[str, Any], tiny_root: Path, tmp_path: Path, compose_cfg: Any
+) -> None:
+    from conftest import TINY_TRAIN
+    from PIL import Image
+
+    from bevmtl.cli.train import build_system
+    from bevmtl.cli.viz import render
+
+    _, cfg = task_models["detection"]
+    torch.manual_seed(0)
+    _, module = build_system(cfg)
+    ckpt = tmp_path / "detection.ckpt"
+    torch.save({"state_dict": module.state_dict(), "hyper_parameters": dict(module.hparams)}, ckpt)
+    viz = compose_cfg(
+        "viz",
+        [
+            f"data.root={tiny_root}",
+            *TINY_TRAIN[:6],
+            f"ckpt_path={ckpt}",
+            "windows=[1]",
+            "animate=true",
+            "max_animation_frames=2",
+        ],
+        tmp_path / "viz",
+    )
+    names = {p.name for p in render(viz)}
+    assert names == {"fig1_01_000001.png", "fig3_01_000001.png", "sequence_01.gif"}
+    with Image.open(tmp_path / "viz" / "sequence_01.gif") as gif:
+        assert gif.n_frames == 2
+        rgb = np.asarray(gif.convert("RGB"))
+    yellow = (rgb[..., 0] > 200) & (rgb[..., 1] > 200) & (rgb[..., 2] < 80)
+    assert yellow.any()  # the predicted boxes are outlined in the animation too
+
+
+def _log_images(model: Any, cfg: Any, folder: Path) -> dict[str, Any]:
+    """Run ``BEVImageLogger`` once for ``model`` on two validation windows; tag -> image."""
+    from types import SimpleNamespace
+
+    from pytorch_lightning.loggers import TensorBoardLogger
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from bevmtl.callbacks import BEVImageLogger
+
+    dm, ds = _val_set(model, cfg)
+    dm.datasets["val"] = ds
+    logger = TensorBoardLogger(str(folder), name="", version="")
+    trainer = SimpleNamespace(
+        sanity_checking=False,
+        is_global_zero=True,
+        current_epoch=0,
+        global_step=0,
+        loggers=[logger],
+        datamodule=dm,
+    )
+    module = SimpleNamespace(model=model, device=torch.device("cpu"))
+    BEVImageLogger(num_windows=2).on_validation_epoch_end(trainer, module)  # type: ignore[arg-type]
+    logger.experiment.flush()
+    events = EventAccumulator(logger.log_dir, size_guidance={"images": 0})
+    events.Reload()
+    return {tag: events.Images(tag)[0] for tag in events.Tags()["images"]}
+
+
+def test_callback_draws_detection_only_and_multitask_models(
+    task_models: dict[str, Any], tmp_path: Path
+) -> None:
+    import io
+
+    from PIL import Image
+
+    windows = ("01_000000", "01_000005")
+    for name, tasks in (("detection", ["detection"]), ("multitask", ["detection", "motion"])):
+        model, cfg = task_models[name]
+        images = _log_images(model, cfg, tmp_path / name)
+        assert sorted(images) == [f"val/{t}/bev_{w}" for t in tasks for w in windows], name
+        det = images[f"val/detection/bev_{windows[0]}"]
+        assert det.height >= 256
+        rgb = np.asarray(Image.open(io.BytesIO(det.encoded_image_string)).convert("RGB"))
+        yellow = (rgb[..., 0] > 200) & (rgb[..., 1] > 200) & (rgb[..., 2] < 80)
+        assert yellow.any(), name  # predicted boxes outlined
+        if "motion" in tasks:  # frames | ground truth | prediction | errors
+            motion = images[f"val/motion/bev_{windows[0]}"]
+            assert motion.width > 3 * motion.height

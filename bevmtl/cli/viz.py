@@ -93,6 +93,11 @@ def render(cfg: DictConfig) -> list[Path]:
     """Write the pictures described by ``cfg`` (``conf/viz.yaml``); returns their paths."""
     from bevmtl.models.residual import ResidualLayer
 
+    if cfg.get("ckpt_path"):  # the network's grid, channels and T: the checkpoint's
+        from bevmtl.checkpoint import apply_trained_data, read_checkpoint, stored_config
+
+        stored = stored_config(read_checkpoint(cfg.ckpt_path), cfg.ckpt_path)
+        apply_trained_data(cfg.data, stored, f"ckpt_path={cfg.ckpt_path}")
     datamodule = build(cfg.data)
     model = _model(cfg, datamodule)
     if model is not None:  # the samples carry what the tasks draw (boxes of their classes, ...)
