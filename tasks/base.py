@@ -68,8 +68,8 @@ __all__ = [
 #: Stages that get their own metric collection.
 STAGES: tuple[str, ...] = ("train", "val", "test")
 
-#: A picture panel: a title and an ``(H, W, 3) uint8`` RGB image in grid orientation (rows along
-#: x, columns along y; ``bevmtl.viz`` turns it forward-up).
+#: A picture panel: a title and an ``(H', W', 3) uint8`` RGB image ready to show, forward (+x)
+#: up and +y to the left, as ``bevmtl.viz``'s ``mask_rgb``/``frames_rgb`` give it.
 Panel = tuple[str, npt.NDArray[np.uint8]]
 
 
@@ -78,7 +78,7 @@ class Drawing:
     """What a task draws of one sample: panels, and boxes to outline on every panel.
 
     Attributes:
-        panels: ``(title, (H, W, 3) uint8)`` images on the grid.
+        panels: ``(title, (H', W', 3) uint8)`` images, forward up (``Panel``).
         boxes: name -> ``(K, 7)`` boxes x, y, z, l, w, h, yaw (LiDAR frame of frame t, metres,
             radians).
     """

@@ -37,3 +37,11 @@ module:
   task_weights:
     detection: 1.0
     motion: 1.0
+# bevmtl-bench multitask: the motion task alone (without the backbone) needs its own
+# current-frame encoder widths (here the backbone's enc1..enc3 widths above)
+bench:
+  alone:
+    tasks:
+      motion:
+        head:
+          encoder_widths: [16, 32, 64]
