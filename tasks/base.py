@@ -62,6 +62,7 @@ __all__ = [
     "SampleFields",
     "StageMetrics",
     "Task",
+    "cell_values",
     "one_sample",
 ]
 
@@ -129,6 +130,33 @@ class StageMetrics(nn.ModuleDict):
         return [self[stage] for stage in self]
 
 
+def cell_values(grid_map: Tensor, cells: Tensor, outside: float | bool) -> Tensor:
+    """Per-point values ``(N,)`` of a per-cell map: each point takes its cell's value.
+
+    Args:
+        grid_map: ``(H, W)`` values of the cells of frame t (rows along x, columns along y).
+        cells: ``(N,) int64`` flat cell index ``row * W + col`` of each point, -1 outside the
+            grid (or dropped).
+        outside: the value of the points with cell -1.
+
+    Gathers and masks without boolean indexing, so the same code runs in deployment.
+    """
+    if grid_map.ndim != 2 or cells.ndim != 1:
+        raise ValueError(
+            f"expected a map (H, W) and cells (N,), got {tuple(grid_map.shape)}, "
+            f"{tuple(cells.shape)}"
+        )
+    flat = grid_map.reshape(-1)
+    cells = cells.to(device=flat.device, dtype=torch.long)
+    if cells.numel() and (int(cells.max()) >= flat.numel() or int(cells.min()) < -1):
+        raise ValueError(
+            f"cell indices must lie in [-1, {flat.numel() - 1}] for a {tuple(grid_map.shape)} "
+            f"grid, got [{int(cells.min())}, {int(cells.max())}]"
+        )
+    picked = flat[cells.clamp(min=0)]
+    return torch.where(cells >= 0, picked, torch.full_like(picked, outside))
+
+
 def one_sample(decoded: Mapping[str, Tensor], b: int) -> dict[str, Tensor]:
     """Sample ``b``'s slice of a batched ``decode`` output (every value indexed on dim 0)."""
     return {k: v[b] for k, v in decoded.items()}
@@ -172,6 +200,28 @@ class Task(nn.Module, abc.ABC):
         if not isinstance(built, nn.Module):
             raise TypeError(f"the head factory returned {type(built).__name__}, not an nn.Module")
         return built
+
+    def feature_head(
+        self,
+        head: nn.Module | Callable[..., nn.Module],
+        backbone_channels: Mapping[str, int] | None,
+        feature_key: str,
+        **derived: Any,
+    ) -> nn.Module:
+        """The head (``make_head``) of a task that reads one backbone map, ``feature_key``: its
+        ``in_channels`` is that map's width, ``derived`` adds the task's own (``num_classes``).
+        A one-line ``ValueError`` when the model has no such backbone map."""
+        if not isinstance(head, nn.Module) and (
+            backbone_channels is None or feature_key not in backbone_channels
+        ):
+            raise ValueError(
+                f"{type(self).__name__} needs the backbone's {feature_key!r} features: select a "
+                "backbone (backbone=bevdetnet)"
+            )
+        width = (
+            {} if backbone_channels is None else {"in_channels": backbone_channels.get(feature_key)}
+        )
+        return self.make_head(head, **width, **derived)
 
     # ------------------------------------------------------------------ training
 

@@ -172,16 +172,9 @@ class KeypointDetectionTask(Task):
         ``feature_key`` map, ``num_classes`` from ``classes``."""
         if isinstance(self._head, nn.Module):
             return
-        if backbone_channels is None or self.feature_key not in backbone_channels:
-            raise ValueError(
-                f"the detection task needs the backbone's {self.feature_key!r} features: "
-                "select a backbone (backbone=bevdetnet)"
-            )
         self._set_head(
-            self.make_head(
-                self._head,
-                in_channels=int(backbone_channels[self.feature_key]),
-                num_classes=len(self.classes),
+            self.feature_head(
+                self._head, backbone_channels, self.feature_key, num_classes=len(self.classes)
             )
         )
 

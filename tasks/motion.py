@@ -39,7 +39,7 @@ from torchmetrics import Metric, MetricCollection
 from bevmtl.data.labels import IGNORE, MOVING, RAW_MOVING, RAW_STATIC, STATIC
 from bevmtl.losses import WeightedCrossEntropy
 
-from .base import STAGES, Drawing, StageMetrics, Task
+from .base import STAGES, Drawing, StageMetrics, Task, cell_values
 
 __all__ = [
     "STAGES",
@@ -65,21 +65,9 @@ def points_from_cells(moving: Tensor, cells: Tensor) -> Tensor:
     Returns:
         ``(N,) bool``: the prediction of each point's cell; points outside the grid are static.
     """
-    if moving.ndim != 2 or cells.ndim != 1:
-        raise ValueError(
-            f"expected moving (H, W) and cells (N,), got {tuple(moving.shape)}, "
-            f"{tuple(cells.shape)}"
-        )
-    flat = moving.reshape(-1).bool()
-    cells = cells.to(device=flat.device, dtype=torch.long)
-    if cells.numel() and (int(cells.max()) >= flat.numel() or int(cells.min()) < -1):
-        raise ValueError(
-            f"cell indices must lie in [-1, {flat.numel() - 1}] for a {tuple(moving.shape)} grid, "
-            f"got [{int(cells.min())}, {int(cells.max())}]"
-        )
-    inside = cells >= 0
-    # Gather-and-mask without boolean indexing: the same code runs in deployment.
-    return flat[cells.clamp(min=0)] & inside
+    if moving.ndim != 2:
+        raise ValueError(f"expected moving (H, W), got {tuple(moving.shape)}")
+    return cell_values(moving.bool(), cells, False)
 
 
 def cell_frequencies(label_maps: Iterable[Any]) -> list[float]:

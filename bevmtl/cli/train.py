@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -50,7 +49,7 @@ def build_system(cfg: DictConfig) -> tuple[Any, Any]:
     return datamodule, module
 
 
-def _resume_path(cfg: DictConfig, module: Any, scratch: Path) -> str | None:
+def _resume_path(cfg: DictConfig, module: Any, scratch: Path | None) -> str | None:
     """The checkpoint to resume from (``ckpt_path``), checked before Lightning sees it.
 
     A URL is refused unless ``ckpt_allow_url=true``; then it is downloaded into ``scratch`` and
@@ -75,6 +74,7 @@ def _resume_path(cfg: DictConfig, module: Any, scratch: Path) -> str | None:
             )
         from torch.hub import download_url_to_file
 
+        assert scratch is not None, "a URL is downloaded into a scratch folder"
         local = scratch / "resume.ckpt"
         try:
             download_url_to_file(path, str(local), progress=False)
@@ -97,11 +97,10 @@ def train(cfg: DictConfig) -> dict[str, Any]:
 
     pl.seed_everything(cfg.seed, workers=True)
     datamodule, module = build_system(cfg)
-    scratch = Path(tempfile.mkdtemp(prefix="bevmtl-resume-"))
-    try:
-        return _fit(cfg, datamodule, module, _resume_path(cfg, module, scratch))
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
+    if cfg.get("ckpt_path") is not None and "://" in str(cfg.ckpt_path):
+        with tempfile.TemporaryDirectory(prefix="bevmtl-resume-") as scratch:  # the download
+            return _fit(cfg, datamodule, module, _resume_path(cfg, module, Path(scratch)))
+    return _fit(cfg, datamodule, module, _resume_path(cfg, module, None))
 
 
 def _fit(cfg: DictConfig, datamodule: Any, module: Any, resume: str | None) -> dict[str, Any]:
