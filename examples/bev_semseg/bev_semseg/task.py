@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 import torch.nn.functional as F
-from bevmtl.tasks.base import DataRequest, Drawing, Task
+from bevmtl.tasks.base import DataRequest, Drawing, Task, cell_values
 from torch import Tensor, nn
 from torchmetrics import MetricCollection
 
@@ -141,16 +141,9 @@ class BEVSemSegTask(Task):
         ``feature_key`` map, ``num_classes`` from ``classes``."""
         if isinstance(self._head, nn.Module):
             return
-        if backbone_channels is None or self.feature_key not in backbone_channels:
-            raise ValueError(
-                f"the bev_semseg task needs the backbone's {self.feature_key!r} features: "
-                "select a backbone (backbone=bevdetnet)"
-            )
         self._set_head(
-            self.make_head(
-                self._head,
-                in_channels=int(backbone_channels[self.feature_key]),
-                num_classes=len(self.classes),
+            self.feature_head(
+                self._head, backbone_channels, self.feature_key, num_classes=len(self.classes)
             )
         )
 
@@ -231,16 +224,8 @@ class BEVSemSegTask(Task):
 
     def point_outputs(self, decoded: Mapping[str, Tensor], cells: Tensor) -> dict[str, Tensor]:
         """``{"classes": (N,) int64}``: each point's cell class; 255 outside the grid (-1)."""
-        flat = decoded["classes"].reshape(-1)
-        cells = cells.to(device=flat.device, dtype=torch.long)
-        if cells.numel() and (int(cells.max()) >= flat.numel() or int(cells.min()) < -1):
-            raise ValueError(
-                f"cell indices must lie in [-1, {flat.numel() - 1}], got "
-                f"[{int(cells.min())}, {int(cells.max())}]"
-            )
-        inside = cells >= 0
-        picked = flat[cells.clamp(min=0)].long()
-        return {"classes": torch.where(inside, picked, torch.full_like(picked, self.ignore_index))}
+        classes = decoded["classes"].long()
+        return {"classes": cell_values(classes, cells, self.ignore_index)}
 
     def raw_ids(self, point_classes: npt.ArrayLike) -> npt.NDArray[np.uint32]:
         """Raw SemanticKITTI ids ``(N,) uint32`` of per-point classes: each class's first raw id
