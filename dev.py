@@ -2,7 +2,7 @@
 """Set up a local virtual environment and run bevmtl's main job or its test suite.
 
     python3 dev.py run    # .venv + the main job on the built-in synthetic default
-    python3 dev.py test   # .venv + ruff (lint, format check) + mypy + pytest
+    python3 dev.py test   # .venv + ruff (lint, format) + mypy + pytest (bevmtl, example plugins)
     python3 dev.py bench  # .venv + the data and model benchmarks (bevmtl-bench data, model)
 
 Extra arguments after the verb go to the job (``run``) or to pytest (``test``). Only the standard
@@ -76,6 +76,11 @@ def main(argv: list[str]) -> int:
             _run(py, "-m", "ruff", "format", "--check", ".")
             _run(py, "-m", "mypy")
             _run(py, "-m", "pytest", *rest)
+            # each example plugin's own suite, in its own pytest run (its own conftest and
+            # settings), unless the arguments name test paths
+            if not any(Path(a.split("::")[0]).exists() for a in rest):
+                for example in EXAMPLES:
+                    _run(py, "-m", "pytest", example.relative_to(ROOT) / "tests", *rest)
     except subprocess.CalledProcessError as err:
         return err.returncode or 1
     return 0

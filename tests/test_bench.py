@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from conftest import TINY_TRAIN
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -27,8 +28,6 @@ def _plugin_conf(folder: Path) -> Path:
 
 
 def test_multitask_bench_rows_per_task(tiny_root: Path, tmp_path: Path, capsys: Any) -> None:
-    from conftest import TINY_TRAIN
-
     from bevmtl.cli.bench import main
 
     conf = _plugin_conf(tmp_path / "plugin_conf")

@@ -20,6 +20,7 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from conftest import TINY_TRAIN
 from onnx import numpy_helper
 
 from bevmtl.export.manifest import read_manifest, sha256_file
@@ -600,8 +601,6 @@ def test_evaluation_figures_are_the_task_metrics(
 def multitask(tiny_root: Path, compose_cfg: Any, tmp_path_factory: pytest.TempPathFactory) -> Any:
     """``(model, data)``: an untrained tiny multi-task model (the shared backbone with the
     detection and motion heads) and its data module, from ``experiment=multitask``."""
-    from conftest import TINY_TRAIN
-
     from bevmtl.config import build
 
     cfg = compose_cfg(

@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from conftest import TINY_TRAIN
 
 from bevmtl.data.labels import IGNORE, MOVING, STATIC
 from bevmtl.models.residual import ResidualLayer
@@ -183,8 +184,6 @@ def task_models(
     """Untrained tiny models, name -> ``(model, cfg)``: motion segmentation alone (no
     backbone), detection alone (BEVDetNet, every top-3 peak a detection) and both on one
     backbone (``experiment=multitask``)."""
-    from conftest import TINY_TRAIN
-
     from bevmtl.config import build
 
     out = tmp_path_factory.mktemp("task_models")
@@ -266,7 +265,6 @@ def test_outline_boxes_forward_up() -> None:
 def test_viz_and_gif_of_a_detection_only_checkpoint(
     task_models: dict[str, Any], tiny_root: Path, tmp_path: Path, compose_cfg: Any
 ) -> None:
-    from conftest import TINY_TRAIN
     from PIL import Image
 
     from bevmtl.cli.train import build_system
