@@ -37,12 +37,15 @@ import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from bevmtl.errors import BEVMTLError
 from bevmtl.geometry import BEVGrid
+
+if TYPE_CHECKING:
+    from bevmtl.models.multitask import MultiTaskModel
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -55,6 +58,7 @@ __all__ = [
     "grid_from_config",
     "is_url",
     "load_model",
+    "load_with_data",
     "plugin_targets",
     "read_checkpoint",
 ]
@@ -270,12 +274,15 @@ def check_state_dict(
 
 def load_model(
     path: str | os.PathLike[str], trusted: Iterable[str] = ()
-) -> tuple[torch.nn.Module, dict[str, Any]]:
-    """``(model in eval mode, its stored run config)`` rebuilt from a checkpoint.
+) -> tuple[MultiTaskModel, dict[str, Any]]:
+    """``(MultiTaskModel in eval mode, its stored run config)`` rebuilt from a checkpoint.
 
     Only allow-listed targets are built (module docstring); ``trusted`` adds the operator's.
-    Raises ``CheckpointError`` (one line) for every way the file can be wrong.
+    Raises ``CheckpointError`` (one line) for every way the file can be wrong, a model that
+    is not a ``MultiTaskModel`` included.
     """
+    from bevmtl.models.multitask import MultiTaskModel
+
     where = f"ckpt_path={path}"
     ckpt = read_checkpoint(path)
     config = stored_config(ckpt, path)
@@ -283,7 +290,29 @@ def load_model(
     state = ckpt["state_dict"]
     check_state_dict(model, state, where, prefix="model.")
     model.load_state_dict({k.removeprefix("model."): v for k, v in state.items()})
+    require_model_type(model, MultiTaskModel, where)
+    assert isinstance(model, MultiTaskModel)
     return model.eval(), config
+
+
+def load_with_data(
+    path: str | os.PathLike[str], data_cfg: Any, trusted: Iterable[str] = ()
+) -> tuple[MultiTaskModel, dict[str, Any], Any]:
+    """``(model, stored config, data module)`` for a tool that runs a checkpoint on data.
+
+    The composed ``data_cfg`` (a ``DictConfig``) takes the checkpoint's grid, channels, T and
+    label rule (``apply_trained_data``; the user chose only where the data is), is built, and
+    asked for what the model's tasks need (``MultiTaskModel.data_requests``).
+    """
+    from bevmtl.config import build
+
+    model, config = load_model(path, trusted)
+    where = f"ckpt_path={path}"
+    apply_trained_data(data_cfg, config, where)
+    datamodule = build(data_cfg)
+    check_data(config, datamodule, where)  # a mixed module's sources follow data.grid
+    datamodule.request(model.data_requests())
+    return model, config, datamodule
 
 
 # ----------------------------------------------------------------------------- data

@@ -173,13 +173,10 @@ class StreamingPredictor:
         from the config stored in it. Only allow-listed targets are built (``bevmtl.checkpoint``;
         ``trusted_targets`` adds the caller's); raises ``CheckpointError`` for a foreign,
         untrusted or broken file."""
-        from bevmtl.checkpoint import grid_from_config, load_model, require_model_type
-        from bevmtl.models.multitask import MultiTaskModel
+        from bevmtl.checkpoint import grid_from_config, load_model
 
         where = f"ckpt_path={ckpt_path}"
         model, cfg = load_model(Path(ckpt_path), trusted=trusted_targets)
-        require_model_type(model, MultiTaskModel, where)
-        assert isinstance(model, MultiTaskModel)
         data = cfg.get("data", {})
         grid = grid_from_config(cfg, where)
         kwargs = {k: data[k] for k in ("channels", "label_rule") if k in data}

@@ -655,7 +655,7 @@ class _Server:
                 self.end_headers()
 
             def log_message(self, *args: Any) -> None:
-                pass
+                """Log nothing: the requests are recorded in ``requests`` instead."""
 
         self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.httpd.timeout = 5

@@ -149,7 +149,7 @@ class Example:
         device: torch.device | None = None,
         loose: int | Any = 0,
     ) -> None:
-        pass
+        """Takes every annotation the checker knows; builds nothing (only its signature counts)."""
 
 
 def example(**kwargs: Any) -> dict[str, Any]:

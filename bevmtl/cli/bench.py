@@ -185,7 +185,7 @@ def bench_model(overrides: list[str], repeat: int, train_steps: int, loader_batc
             print(f" (p90 {p90:.1f})")
     # The data: the tasks' requests first, so that the batches carry every task's labels.
     dm = build(cfg.data)
-    dm.request([task.data_request() for task in tasks.values()])
+    dm.request(model.data_requests())
     dm.prepare_data()
     dm.setup("fit")
     # Training throughput on one real batch, every task's loss (the loader is measured below).

@@ -26,15 +26,9 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from bevmtl.checkpoint import (
-    apply_trained_data,
-    check_data,
-    load_model,
-    names,
-    require_model_type,
-)
+from bevmtl.checkpoint import load_with_data, names
 from bevmtl.cli.common import cli_errors
-from bevmtl.config import build, register_resolvers
+from bevmtl.config import register_resolvers
 from bevmtl.errors import ConfigError
 from bevmtl.fileio import atomic_write_text
 from bevmtl.report import FrameStatsAccumulator, write_report
@@ -52,17 +46,10 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     """
     import pytorch_lightning as pl
 
-    from bevmtl.models.multitask import MultiTaskModel
     from bevmtl.training import BEVMTLModule
 
-    where = f"ckpt_path={cfg.ckpt_path}"
-    model, ckpt_cfg = load_model(cfg.ckpt_path, trusted=names(cfg.get("trusted_targets")))
-    require_model_type(model, MultiTaskModel, where)
-    assert isinstance(model, MultiTaskModel)
-    apply_trained_data(cfg.data, ckpt_cfg, where)  # grid, channels, T: the checkpoint's
-    datamodule = build(cfg.data)
-    check_data(ckpt_cfg, datamodule, where)
-    datamodule.request([task.data_request() for _, task in model.named_tasks()])
+    trusted = names(cfg.get("trusted_targets"))
+    model, ckpt_cfg, datamodule = load_with_data(cfg.ckpt_path, cfg.data, trusted)
     module = BEVMTLModule(model, optimizer=torch.optim.SGD, run_config=ckpt_cfg)
     split = cfg.split
     if split not in datamodule.splits:

@@ -33,21 +33,15 @@ __all__ = ["main", "run_export"]
 
 def run_export(cfg: DictConfig) -> Any:
     """Run the export described by ``cfg`` (``conf/export.yaml``); returns the ``ExportResult``."""
-    from bevmtl.checkpoint import apply_trained_data, read_checkpoint, stored_config
-    from bevmtl.export.pipeline import export_checkpoint
+    from bevmtl.checkpoint import load_with_data
+    from bevmtl.export.pipeline import export_model
 
-    stored = stored_config(read_checkpoint(cfg.ckpt_path), cfg.ckpt_path)
-    apply_trained_data(cfg.data, stored, f"ckpt_path={cfg.ckpt_path}")  # the checkpoint's grid
-    datamodule = build(cfg.data)
+    trusted = names(cfg.get("trusted_targets"))
+    model, stored, datamodule = load_with_data(cfg.ckpt_path, cfg.data, trusted)
     target = build(cfg.export)
     options = build(cfg.options)
-    result = export_checkpoint(
-        cfg.ckpt_path,
-        datamodule,
-        cfg.out_dir,
-        target,
-        options,
-        trusted_targets=names(cfg.get("trusted_targets")),
+    result = export_model(
+        model, datamodule, cfg.out_dir, target, options, cfg.ckpt_path, stored.get("model")
     )
     for name, path in sorted(result.files.items()):
         log.info("wrote %s: %s", name, path)

@@ -43,7 +43,7 @@ def build_system(cfg: DictConfig) -> tuple[Any, Any]:
     datamodule = build(cfg.data)
     model = build(cfg.model)
     # the data module provides what the tasks ask for (boxes of their classes, extra fields)
-    datamodule.request([task.data_request() for _, task in model.named_tasks()])
+    datamodule.request(model.data_requests())
     # Built as a partial: Hydra would otherwise try to instantiate the (plain) run config too.
     module = build(cfg.module, _partial_=True)(model=model, run_config=to_plain(cfg))
     return datamodule, module

@@ -39,17 +39,17 @@ log = logging.getLogger("bevmtl.viz")
 __all__ = ["main", "render"]
 
 
-def _model(cfg: DictConfig, datamodule: Any) -> MultiTaskModel | None:
+def _model_and_data(cfg: DictConfig) -> tuple[MultiTaskModel | None, Any]:
+    """The checkpoint's model (or None without ``ckpt_path``) and the data module: with a
+    checkpoint, on its grid, channels and T, carrying what its tasks draw."""
     if not cfg.get("ckpt_path"):
-        return None
-    from bevmtl.checkpoint import check_data, load_model, names, require_model_type
+        return None, build(cfg.data)
+    from bevmtl.checkpoint import load_with_data, names
 
-    where = f"ckpt_path={cfg.ckpt_path}"
-    model, config = load_model(cfg.ckpt_path, trusted=names(cfg.get("trusted_targets")))
-    require_model_type(model, MultiTaskModel, where)
-    check_data(config, datamodule, where)
-    assert isinstance(model, MultiTaskModel)
-    return model.eval()
+    model, _, datamodule = load_with_data(
+        cfg.ckpt_path, cfg.data, names(cfg.get("trusted_targets"))
+    )
+    return model, datamodule
 
 
 def _boxes(dataset: Any, sample: dict[str, Any]) -> dict[str, np.ndarray]:
@@ -93,15 +93,7 @@ def render(cfg: DictConfig) -> list[Path]:
     """Write the pictures described by ``cfg`` (``conf/viz.yaml``); returns their paths."""
     from bevmtl.models.residual import ResidualLayer
 
-    if cfg.get("ckpt_path"):  # the network's grid, channels and T: the checkpoint's
-        from bevmtl.checkpoint import apply_trained_data, read_checkpoint, stored_config
-
-        stored = stored_config(read_checkpoint(cfg.ckpt_path), cfg.ckpt_path)
-        apply_trained_data(cfg.data, stored, f"ckpt_path={cfg.ckpt_path}")
-    datamodule = build(cfg.data)
-    model = _model(cfg, datamodule)
-    if model is not None:  # the samples carry what the tasks draw (boxes of their classes, ...)
-        datamodule.request([task.data_request() for _, task in model.named_tasks()])
+    model, datamodule = _model_and_data(cfg)
     datamodule.prepare_data()
     dataset = datamodule.dataset(cfg.split)
     out = Path(cfg.out_dir)

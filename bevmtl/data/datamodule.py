@@ -517,12 +517,18 @@ class BEVDataModule(pl.LightningDataModule):
     def request(self, requests: Iterable[DataRequest]) -> None:
         """Provide what the tasks ask for (``Task.data_request``): boxes of their classes
         (from ``box_source``, at least ``min_box_points`` points) and their sample fields.
-        Call before ``setup``; datasets built earlier are dropped."""
+        Datasets built earlier are dropped only when that changes what a sample carries (a
+        training module's data asked again, by the export callback, keeps them)."""
         merged = merge_requests(requests)
+        box_spec = self.box_spec
         if merged.box_classes:
-            self.box_spec = BoxSpec(merged.box_classes, self.box_source, self.min_box_points)
-        self.fields = merged.fields
-        self.datasets.clear()
+            box_spec = BoxSpec(merged.box_classes, self.box_source, self.min_box_points)
+        same = box_spec == self.box_spec and [f.fingerprint() for f in merged.fields] == [
+            f.fingerprint() for f in self.fields
+        ]
+        self.box_spec, self.fields = box_spec, merged.fields
+        if not same:
+            self.datasets.clear()
 
     # ------------------------------------------------------------------ preparation
 

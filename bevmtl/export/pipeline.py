@@ -235,7 +235,7 @@ def export_model(
         raise ExportError(f"out_dir={out}: exists and is not a folder")
     model = model.cpu().eval()
     # the samples carry what the tasks score on (boxes of their classes, extra fields)
-    datamodule.request([task.data_request() for _, task in model.named_tasks()])
+    datamodule.request(model.data_requests())
     encoder = datamodule.encoder
     frame_shape = (int(datamodule.num_frames), encoder.num_channels, *encoder.grid.shape)
     graph = DeployableGraph(model, frame_shape)
@@ -645,11 +645,8 @@ def export_checkpoint(
         CheckpointError: not a bevmtl checkpoint, weights that do not fit its model, a model
             that is not a ``MultiTaskModel``, or data that does not match.
     """
-    from bevmtl.checkpoint import check_data, load_model, require_model_type
+    from bevmtl.checkpoint import check_data, load_model
 
-    where = f"ckpt_path={ckpt_path}"
     model, cfg = load_model(Path(ckpt_path), trusted=trusted_targets)
-    require_model_type(model, MultiTaskModel, where)
-    check_data(cfg, datamodule, where)
-    assert isinstance(model, MultiTaskModel)
+    check_data(cfg, datamodule, f"ckpt_path={ckpt_path}")
     return export_model(model, datamodule, out_dir, target, options, ckpt_path, cfg.get("model"))

@@ -58,6 +58,10 @@ class MultiTaskModel(nn.Module):
         for name, task in self.tasks.items():
             yield name, cast("Task", task)
 
+    def data_requests(self) -> list[Any]:
+        """Every task's ``DataRequest`` (``Task.data_request``), for ``BEVDataModule.request``."""
+        return [task.data_request() for _, task in self.named_tasks()]
+
     def forward(self, batch: Mapping[str, Any]) -> dict[str, dict[str, torch.Tensor]]:
         """``batch["bev"]``: ``(B, T, C, H, W)``. Returns each task's raw output dict."""
         bev = batch["bev"]
