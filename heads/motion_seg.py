@@ -12,6 +12,13 @@ e_s = ``encoder_widths[s-1]``, j_i = ``joint_widths[i-1]``.
     decoder, 5 UpBlocks with skips x4, x3, x2, x1 (strides 16, 8, 4, 2; none at stride 1),
         3x3 conv-BN-ReLU, 1x1 conv -> {"logits": (B, num_classes, H, W)}
 
+Opt-in CPU-speed variants (each changes the function; the defaults are the paper's layers):
+``stem="strided"`` makes every per-frame encoder's first block a ``StridedDownBlock`` (both its
+convolutions at stride 2), ``upsample="shuffle"`` ends the decoder at stride 2 (4 UpBlocks, the
+3x3 block at stride 2, a 1x1 conv to ``4 * num_classes`` channels and a 2x2 pixel shuffle), and
+``kernel_size=3`` shrinks every DownBlock's 5x5 convolution. With the first two the head has no
+convolution at full resolution.
+
 ``single_encoder=True`` stacks the frames and residuals as channels into one encoder (no
 fusion). With ``current_channels`` the current frame's stage features come from a shared
 backbone (``current_features["enc1".."enc3"]``) and the head has no current-frame encoder.
@@ -26,19 +33,38 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from bevmtl.models.blocks import ConvBNReLU, DownBlock, UpBlock, check_divisible, check_widths
+from bevmtl.models.blocks import (
+    ConvBNReLU,
+    DownBlock,
+    StridedDownBlock,
+    UpBlock,
+    check_divisible,
+    check_widths,
+)
 from bevmtl.models.residual import RESIDUAL_MODES, ResidualLayer
 
 TOTAL_STRIDE = 32
+STEMS: tuple[str, ...] = ("pool", "strided")
+UPSAMPLES: tuple[str, ...] = ("conv", "shuffle")
 
 
 class _FrameEncoder(nn.Module):
-    """3 DownBlocks; ``(B, C_in, H, W) -> [(B, e_s, H/2^s, W/2^s) for s = 1, 2, 3]``."""
+    """3 DownBlocks; ``(B, C_in, H, W) -> [(B, e_s, H/2^s, W/2^s) for s = 1, 2, 3]``.
 
-    def __init__(self, in_channels: int, widths: Sequence[int]) -> None:
+    ``stem="strided"``: the first is a ``StridedDownBlock``; ``kernel_size``: the DownBlocks'
+    first convolution.
+    """
+
+    def __init__(
+        self, in_channels: int, widths: Sequence[int], stem: str = "pool", kernel_size: int = 5
+    ) -> None:
         super().__init__()
         cins = (in_channels, *widths[:-1])
-        self.blocks = nn.ModuleList(DownBlock(a, b) for a, b in zip(cins, widths, strict=True))
+        first = StridedDownBlock if stem == "strided" else DownBlock
+        self.blocks = nn.ModuleList(
+            (first if s == 0 else DownBlock)(a, b, kernel_size)
+            for s, (a, b) in enumerate(zip(cins, widths, strict=True))
+        )
 
     def forward(self, x: Tensor) -> list[Tensor]:
         stages = []
@@ -84,7 +110,13 @@ class MotionSegHead(nn.Module):
             current-frame encoder (a 1x1 conv-BN-ReLU adapts widths that differ).
         decoder_widths: channels of the 5 UpBlocks (strides 16, 8, 4, 2, 1); the last is also
             the width of the full-resolution conv block. Default ``(j_3, j_2, j_1, e_1, e_1)``.
+            With ``upsample="shuffle"`` the last is the width of the stride-2 conv block.
         prior_prob: initial probability of the moving class (bias prior of the last conv).
+        stem: ``"pool"`` (paper: 5x5 and 3x3 convs at full resolution, then max-pool) or
+            ``"strided"`` (both at stride 2) for the per-frame encoders' first block.
+        upsample: ``"conv"`` (paper: an UpBlock to full resolution and a 3x3 block there) or
+            ``"shuffle"`` (decode to stride 2, predict 2x2 cells per position, pixel shuffle).
+        kernel_size: the DownBlocks' first convolution, 5 (paper) or 3.
     """
 
     def __init__(
@@ -101,6 +133,9 @@ class MotionSegHead(nn.Module):
         current_channels: Sequence[int] | None = None,
         decoder_widths: Sequence[int] | None = None,
         prior_prob: float = 0.02,
+        stem: Literal["pool", "strided"] = "pool",
+        upsample: Literal["conv", "shuffle"] = "conv",
+        kernel_size: int = 5,
     ) -> None:
         super().__init__()
         for name, value in (("in_channels", in_channels), ("num_frames", num_frames)):
@@ -112,6 +147,12 @@ class MotionSegHead(nn.Module):
             raise ValueError(f"residual must be one of {RESIDUAL_MODES} or None, got {residual!r}")
         if not 0.0 < prior_prob < 1.0:
             raise ValueError(f"prior_prob must be in (0, 1), got {prior_prob!r}")
+        if stem not in STEMS:
+            raise ValueError(f"stem must be one of {STEMS}, got {stem!r}")
+        if upsample not in UPSAMPLES:
+            raise ValueError(f"upsample must be one of {UPSAMPLES}, got {upsample!r}")
+        if kernel_size not in (3, 5):
+            raise ValueError(f"kernel_size must be 3 or 5, got {kernel_size!r}")
         enc = check_widths("encoder_widths", encoder_widths, 3)
         jnt = check_widths("joint_widths", joint_widths, 4)
         if decoder_widths is None:
@@ -132,13 +173,19 @@ class MotionSegHead(nn.Module):
         own_frames = num_frames - (cur is not None)  # frames the head encodes itself
         if single_encoder:
             self.encoders = nn.ModuleList(
-                [_FrameEncoder(num_frames * in_channels + (num_frames - 1) * res_ch, enc)]
+                [
+                    _FrameEncoder(
+                        num_frames * in_channels + (num_frames - 1) * res_ch, enc, stem, kernel_size
+                    )
+                ]
             )
         elif shared_encoders:
-            self.encoders = nn.ModuleList([_FrameEncoder(in_channels + res_ch, enc)][:own_frames])
+            self.encoders = nn.ModuleList(
+                [_FrameEncoder(in_channels + res_ch, enc, stem, kernel_size)][:own_frames]
+            )
         else:  # one per frame; frame 0 only without a backbone, past frames see [F_k, R_k]
             cins = ([] if cur else [in_channels]) + [in_channels + res_ch] * (num_frames - 1)
-            self.encoders = nn.ModuleList(_FrameEncoder(c, enc) for c in cins)
+            self.encoders = nn.ModuleList(_FrameEncoder(c, enc, stem, kernel_size) for c in cins)
         self.adapters = nn.ModuleList(
             nn.Identity() if c == e else ConvBNReLU(c, e, 1)
             for c, e in zip(cur or (), enc, strict=False)
@@ -147,20 +194,25 @@ class MotionSegHead(nn.Module):
             [] if single_encoder else (_StageFusion(e, num_frames, joint_features) for e in enc)
         )
         self.joint = nn.ModuleList(
-            DownBlock(a, b)
+            DownBlock(a, b, kernel_size)
             for a, b in zip((enc[0], jnt[0] + enc[1], jnt[1] + enc[2], jnt[2]), jnt, strict=True)
         )
         skips = (jnt[2], jnt[1] + enc[2], jnt[0] + enc[1], enc[0], 0)
-        self.decoder = nn.ModuleList(
-            UpBlock(a, s, b) for a, s, b in zip((jnt[3], *dec[:-1]), skips, dec, strict=True)
-        )
-        self.refine = ConvBNReLU(dec[-1], dec[-1], 3)
-        self.classifier = nn.Conv2d(dec[-1], num_classes, 1)
+        ups = zip((jnt[3], *dec[:-1]), skips, dec, strict=True)
+        if upsample == "shuffle":  # no UpBlock to stride 1: refine at stride 2 from dec[3]
+            ups = zip((jnt[3], *dec[:3]), skips[:4], dec[:4], strict=True)
+        self.decoder = nn.ModuleList(UpBlock(a, s, b) for a, s, b in ups)
+        refine_in = dec[3] if upsample == "shuffle" else dec[4]
+        self.refine = ConvBNReLU(refine_in, dec[-1], 3)
+        # "shuffle": 4 logits per class, one per cell of each 2x2 block (PixelShuffle's order)
+        cells = 4 if upsample == "shuffle" else 1
+        self.classifier = nn.Conv2d(dec[-1], num_classes * cells, 1)
+        self.shuffle = nn.PixelShuffle(2) if upsample == "shuffle" else nn.Identity()
         # Small weights and a bias prior: p(moving) ~ prior_prob at the start (focal-loss style).
         nn.init.normal_(self.classifier.weight, std=0.01)
         prior = torch.zeros(num_classes)  # 2 classes: softmax gives p(moving) = prior_prob
         prior[-1] = math.log(prior_prob / (1.0 - prior_prob))
-        self.classifier.bias = nn.Parameter(prior)
+        self.classifier.bias = nn.Parameter(prior.repeat_interleave(cells))
 
     def forward(
         self, frames: Tensor, current_features: dict[str, Tensor] | None = None
@@ -210,9 +262,10 @@ class MotionSegHead(nn.Module):
         x3 = torch.cat([self.joint[1](x2), fused[2]], 1)
         x4 = self.joint[2](x3)
         y = self.joint[3](x4)
-        for up, skip in zip(self.decoder, (x4, x3, x2, x1, None), strict=True):
+        skips = (x4, x3, x2, x1, None)[: len(self.decoder)]  # 4 UpBlocks with "shuffle"
+        for up, skip in zip(self.decoder, skips, strict=True):
             y = up(y, skip)
-        return self.classifier(self.refine(y))
+        return self.shuffle(self.classifier(self.refine(y)))
 
     def _check(self, frames: Tensor, current: dict[str, Tensor] | None) -> None:
         if frames.ndim != 5 or frames.shape[1:3] != (self.num_frames, self.in_channels):

@@ -2,7 +2,8 @@
 
     bevmtl-bench data                 # synthetic window (generated in a temp folder)
     bevmtl-bench data --sequence DIR  # a SemanticKITTI sequence folder (labels optional)
-    bevmtl-bench model                # parameters, size, MACs, CPU latency, training throughput
+    bevmtl-bench model                # parameters, MACs, latency, GMAC/s vs SGEMM, layer profile
+    bevmtl-bench realism              # synthetic vs the real shared scans, overlap per histogram
 
 ``data`` prints, per stage, the median and 90th percentile over ``--repeat`` runs of one window
 of T scans: reading the files, explicit compensation of the past scans (``compensate_window``),
@@ -14,8 +15,15 @@ thread, so the figures are single-core ones.
 ``model`` builds the configured model (``conf/train.yaml`` defaults, any overrides after
 ``--``) and prints parameters, FP32 size, GMAC per inference at the configured grid (the whole
 model, its backbone and each task), batch-1 CPU latency of the whole model with 1 and 2 threads
-(eager, NCHW and channels-last), training samples/s (every task's loss on a real batch), and
-data-loader samples/s measured on its own.
+(eager, NCHW and channels-last), the speed table (``bevmtl.export.speed``: PyTorch FP32 NCHW /
+channels-last / bfloat16 autocast and onnxruntime FP32 / INT8 / INT8-CPU on ``--threads``
+threads, each with its GMAC/s and its ratio to a one-thread SGEMM measured in the same
+process; then onnxruntime's per-layer profile of ``--profile``: the top layers by time and the
+slowest per MAC), training samples/s (every task's loss on a real batch), and data-loader
+samples/s measured on its own.
+
+``realism`` compares synthetic scans against real ones (``bevmtl.cli.realism``): histograms of
+range, height, remission, points per ring and missing returns, each with an overlap score.
 
 ``multitask`` compares the inference cost (parameters, GMAC, batch-1 CPU latency) of
 ``experiment=multitask`` (any overrides, e.g. ``task=[detection,motion,bev_semseg]``) against
@@ -45,7 +53,9 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import statistics  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from collections.abc import Callable  # noqa: E402
@@ -145,9 +155,60 @@ def bench_generator(frames: int, repeat: int) -> None:
     )
 
 
-def bench_model(overrides: list[str], repeat: int, train_steps: int, loader_batches: int) -> None:
-    """Print model size, MACs (whole model, backbone and each task), latency and
-    training/data-loader throughput."""
+@dataclasses.dataclass(frozen=True)
+class SpeedArgs:
+    """``bevmtl-bench model`` speed options: threads, repeats, calibration windows, which
+    onnxruntime file to profile, and how many layers to list."""
+
+    threads: int = 1
+    repeat: int = 10
+    calibration_windows: int = 8
+    profile: str = "int8_cpu"
+    top: int = 12
+    onnx: bool = True
+
+
+def bench_speed(
+    model: Any, frame_shape: tuple[int, ...], macs: int, dataset: Any, opts: SpeedArgs
+) -> None:
+    """The speed table: every variant's latency, GMAC/s and ratio to a one-thread SGEMM in this
+    process, then the per-layer profile of one onnxruntime file."""
+    from bevmtl.export.quantize import calibration_windows
+    from bevmtl.export.speed import (
+        format_layers,
+        format_variants,
+        layer_profile,
+        sgemm_gmacs,
+        variant_timings,
+    )
+
+    sgemm = sgemm_gmacs(threads=1)
+    cal = list(calibration_windows(dataset, opts.calibration_windows)) if opts.onnx else []
+    with tempfile.TemporaryDirectory(prefix="bevmtl-bench-") as tmp:
+        rows = variant_timings(
+            model, frame_shape, macs, sgemm, cal, opts.threads, opts.repeat, tmp, opts.onnx
+        )
+        print(f"speed ({opts.threads} thread(s), batch 1, {len(cal)} calibration windows):")
+        print(format_variants(rows, macs, sgemm))
+        path = Path(tmp) / f"model_{opts.profile}.onnx"
+        if opts.onnx and opts.profile != "none":
+            if not path.is_file():
+                raise ValueError(f"--profile {opts.profile}: no such variant was exported")
+            window = np.asarray(cal[0] if cal else np.zeros(frame_shape), np.float32)[None]
+            print(f"per-layer profile, onnxruntime {opts.profile}:")
+            print(format_layers(layer_profile(path, window, opts.threads), opts.top, sgemm))
+
+
+def bench_model(
+    overrides: list[str],
+    repeat: int,
+    train_steps: int,
+    loader_batches: int,
+    speed: SpeedArgs | None = None,
+) -> None:
+    """Print model size, MACs (whole model, backbone and each task), latency, the speed table
+    (GMAC/s per variant against a one-thread SGEMM, per-layer profile) and training/data-loader
+    throughput."""
     import torch
     from hydra import compose, initialize_config_module
 
@@ -188,6 +249,10 @@ def bench_model(overrides: list[str], repeat: int, train_steps: int, loader_batc
     dm.request(model.data_requests())
     dm.prepare_data()
     dm.setup("fit")
+    if speed is not None:
+        bench_speed(model, (t, c, *grid.shape), macs, dm.dataset("train"), speed)
+    if train_steps <= 0:
+        return
     # Training throughput on one real batch, every task's loss (the loader is measured below).
     train_batch = next(iter(dm.train_dataloader()))
     targets = {name: task.build_targets(train_batch) for name, task in tasks.items()}
@@ -409,8 +474,14 @@ def bench_multitask(overrides: list[str], repeat: int, threads: int) -> None:
 
 @cli_errors("bevmtl-bench")
 def main(argv: list[str] | None = None) -> int:
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    if args_in[:1] == ["realism"]:  # its own parser and error prefix (bevmtl.cli.realism)
+        from bevmtl.cli.realism import main as realism_main
+
+        return realism_main(args_in[1:])
     ap = argparse.ArgumentParser(prog="bevmtl-bench", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what")
+    sub.add_parser("realism", help="synthetic vs real scans (bevmtl-bench realism --help)")
     data = sub.add_parser("data", help="preprocessing and generator (default)")
     data.add_argument("--sequence", type=Path, help="SemanticKITTI sequence (default: synthetic)")
     data.add_argument("--poses-file", default="poses.txt")
@@ -420,10 +491,18 @@ def main(argv: list[str] | None = None) -> int:
     data.add_argument("--generator-frames", type=int, default=5)
     data.add_argument("--generator-repeat", type=int, default=2)
     data.add_argument("--skip-generator", action="store_true")
-    model = sub.add_parser("model", help="model size, MACs, latency, throughput")
+    model = sub.add_parser("model", help="model size, MACs, latency, speed, throughput")
     model.add_argument("--repeat", type=int, default=10)
-    model.add_argument("--train-steps", type=int, default=3)
+    model.add_argument("--train-steps", type=int, default=3, help="0: skip training figures")
     model.add_argument("--loader-batches", type=int, default=5)
+    model.add_argument("--threads", type=int, default=1, help="threads of the speed table")
+    model.add_argument("--calibration-windows", type=int, default=8, help="INT8 calibration")
+    model.add_argument(
+        "--profile", default="int8_cpu", choices=("fp32", "int8", "int8_cpu", "none")
+    )
+    model.add_argument("--top", type=int, default=12, help="layers per profile table")
+    model.add_argument("--no-speed", action="store_true", help="skip the speed table")
+    model.add_argument("--no-onnx", action="store_true", help="speed table: PyTorch only")
     model.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. experiment=quickstart")
     multi = sub.add_parser("multitask", help="multi-task model vs each task run separately")
     multi.add_argument("--repeat", type=int, default=20)
@@ -453,7 +532,21 @@ def main(argv: list[str] | None = None) -> int:
         bench_multitask(args.overrides, args.repeat, args.threads)
         return 0
     if args.what == "model":
-        bench_model(args.overrides, args.repeat, args.train_steps, args.loader_batches)
+        speed = SpeedArgs(
+            args.threads,
+            args.repeat,
+            args.calibration_windows,
+            args.profile,
+            args.top,
+            not args.no_onnx,
+        )
+        bench_model(
+            args.overrides,
+            args.repeat,
+            args.train_steps,
+            args.loader_batches,
+            None if args.no_speed else speed,
+        )
         return 0
     if args.what is None:
         args = ap.parse_args(["data", *(argv or [])])

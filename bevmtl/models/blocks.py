@@ -1,9 +1,9 @@
 """BEVDetNet building blocks shared by the backbone and the heads.
 
-Shapes are ``(B, C, H, W)`` in BEV cells. A ``DownBlock`` halves ``H`` and ``W``, an ``UpBlock``
-doubles them; both use only ops that TensorRT (and the Xavier/Orin DLA) run natively: plain
-convolutions, batch norm, ReLU, 2x2 max-pool and a kernel=stride=2 transposed convolution
-without ``output_padding``.
+Shapes are ``(B, C, H, W)`` in BEV cells. A ``DownBlock`` or ``StridedDownBlock`` halves ``H``
+and ``W``, an ``UpBlock`` doubles them; all use only ops that TensorRT (and the Xavier/Orin DLA)
+run natively: plain and stride-2 convolutions, batch norm, ReLU, 2x2 max-pool and a
+kernel=stride=2 transposed convolution without ``output_padding``.
 """
 
 from __future__ import annotations
@@ -53,14 +53,25 @@ def init_weights(module: nn.Module) -> None:
 class ConvBNReLU(nn.Sequential):
     """``kernel_size`` x ``kernel_size`` convolution (same padding, no bias), batch norm, ReLU.
 
-    ``(B, in_channels, H, W) -> (B, out_channels, H, W)``.
+    ``(B, in_channels, H, W) -> (B, out_channels, H / stride, W / stride)``.
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3) -> None:
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1
+    ) -> None:
         if kernel_size % 2 != 1:
             raise ValueError(f"kernel_size must be odd for same padding, got {kernel_size}")
+        if stride not in (1, 2):
+            raise ValueError(f"stride must be 1 or 2, got {stride}")
         super().__init__(
-            nn.Conv2d(in_channels, out_channels, kernel_size, padding=kernel_size // 2, bias=False),
+            nn.Conv2d(
+                in_channels,
+                out_channels,
+                kernel_size,
+                stride=stride,
+                padding=kernel_size // 2,
+                bias=False,
+            ),
             nn.BatchNorm2d(out_channels),
             nn.ReLU(inplace=True),
         )
@@ -71,13 +82,32 @@ class DownBlock(nn.Sequential):
     """BEVDetNet downsampling block: 5x5 conv-BN-ReLU, 3x3 conv-BN-ReLU, 2x2 max-pool.
 
     ``(B, in_channels, H, W) -> (B, out_channels, H/2, W/2)``; ``H`` and ``W`` must be even.
+    ``kernel_size`` replaces the first convolution's 5 (3: 0.36x its MACs).
     """
 
-    def __init__(self, in_channels: int, out_channels: int) -> None:
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5) -> None:
         super().__init__(
-            ConvBNReLU(in_channels, out_channels, 5),
+            ConvBNReLU(in_channels, out_channels, kernel_size),
             ConvBNReLU(out_channels, out_channels, 3),
             nn.MaxPool2d(2),
+        )
+
+
+class StridedDownBlock(nn.Sequential):
+    """A ``DownBlock`` that downsamples first: stride-2 5x5 conv-BN-ReLU, then 3x3 conv-BN-ReLU.
+
+    ``(B, in_channels, H, W) -> (B, out_channels, H/2, W/2)``; ``H`` and ``W`` must be even.
+    Both convolutions run at half resolution: a quarter of a ``DownBlock``'s MACs, and no
+    narrow full-resolution layer (CPU kernels reach half their throughput on 8-channel maps).
+    The stride-2 5x5 kernel still sees every input cell, so one-cell displacements are not
+    lost the way a pooling-first stem would lose them. A different function from ``DownBlock``:
+    weights do not carry over.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5) -> None:
+        super().__init__(
+            ConvBNReLU(in_channels, out_channels, kernel_size, stride=2),
+            ConvBNReLU(out_channels, out_channels, 3),
         )
 
 
