@@ -1,4 +1,4 @@
-"""Streaming inference for any set of tasks: one raw scan and its pose at a time.
+"""Streaming inference for any set of tasks: one raw scan (and its pose, if known) at a time.
 
 ``StreamingPredictor.step(points, pose)`` keeps the past T-1 scans, builds the window
 ``[t, t-1, ...]`` exactly as the data pipeline does (``Window`` + ``BEVEncoder.encode_window``:
@@ -13,6 +13,12 @@ training and evaluation use) and back-projects per-point values (``Task.point_ou
         result.points["motion"]["moving"]      # (N,) bool per input point
         result.decoded["motion"]["moving"]     # (H, W) bool, rows along x, columns along y
         result.decoded["detection"]["boxes"]   # (D, 7) where a detection task is exported
+
+Without poses (a robot without SLAM): ``pred.step(points)`` estimates each scan's pose with
+LiDAR odometry (``bevmtl.data.odometry.LidarOdometry``, KISS-ICP, ``pip install
+"bevmtl[odometry]"``), built on the first pose-less step unless one is passed as ``odometry``;
+``result.pose`` is the pose used. A stream takes poses on every step or on none: mixing the two
+raises ``DataError`` (``reset()`` starts a new stream, and a new odometry map).
 
 Non-finite input: points with a NaN or inf (x, y, z or remission) are left out of the window,
 get the cell index -1 (outside the grid) for the per-point outputs and are counted in
@@ -33,7 +39,7 @@ from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -44,6 +50,7 @@ from bevmtl.data.semantickitti import DataError, Frame, Window
 from bevmtl.export.runtime import Backend, TorchBackend, open_backend
 
 if TYPE_CHECKING:
+    from bevmtl.data.odometry import LidarOdometry
     from bevmtl.models.multitask import MultiTaskModel
 
 __all__ = ["StreamResult", "StreamingPredictor", "StreamingSegmenter"]
@@ -62,8 +69,11 @@ class StreamResult:
         cells: ``(N,) int64`` flat cell index of each input point, ``-1`` outside the grid or
             non-finite.
         padded: ``(T,) bool`` which past frames repeat the earliest scan (stream start).
-        timings_ms: ``preprocess``, ``model`` and ``decode`` wall times.
+        timings_ms: ``preprocess``, ``model`` and ``decode`` wall times (and ``odometry``
+            where the pose was estimated).
         dropped: input points with a NaN or inf that were left out.
+        pose: ``(4, 4) float64`` LiDAR pose of the scan used for compensation (metres): the one
+            given, or the odometry's estimate in the stream's first LiDAR frame.
     """
 
     decoded: dict[str, dict[str, np.ndarray]]
@@ -73,6 +83,7 @@ class StreamResult:
     padded: tuple[bool, ...]
     timings_ms: dict[str, float] = field(default_factory=dict)
     dropped: int = 0
+    pose: npt.NDArray[np.float64] | None = None
 
 
 def _output_groups(tasks: Sequence[str], names: Sequence[str]) -> dict[str, dict[str, str]]:
@@ -97,6 +108,9 @@ class StreamingPredictor:
         model: the ``MultiTaskModel`` whose tasks decode the backend's outputs (its weights are
             not used with an ONNX/TensorRT backend).
         compensate: map past scans into frame t with the poses (as in training).
+        odometry: the pose source of ``step`` calls without a pose: ``"auto"`` (default) builds
+            a ``LidarOdometry()`` on the first such call, a ``LidarOdometry`` is used as given
+            (reset with the stream), None makes the pose required.
     """
 
     def __init__(
@@ -106,6 +120,7 @@ class StreamingPredictor:
         num_frames: int,
         model: MultiTaskModel,
         compensate: bool = True,
+        odometry: LidarOdometry | Literal["auto"] | None = "auto",
     ) -> None:
         if num_frames < 1:
             raise ValueError(f"num_frames must be >= 1, got {num_frames}")
@@ -128,6 +143,11 @@ class StreamingPredictor:
         self.compensate = compensate
         self._past: deque[tuple[Frame, npt.NDArray[np.float64]]] = deque(maxlen=num_frames - 1)
         self._buffer = np.zeros(want, dtype=np.float32)
+        if isinstance(odometry, str) and odometry != "auto":
+            raise ValueError(f"odometry must be 'auto', a LidarOdometry or None, got {odometry!r}")
+        self.odometry = odometry
+        #: ``"given"`` or ``"odometry"`` once the stream's first scan is in; None before.
+        self._pose_source: str | None = None
 
     # ------------------------------------------------------------------ construction
 
@@ -189,8 +209,46 @@ class StreamingPredictor:
     # ------------------------------------------------------------------ streaming
 
     def reset(self) -> None:
-        """Forget the past scans (a new sequence starts)."""
+        """Forget the past scans (a new sequence starts), and the odometry's map and poses."""
         self._past.clear()
+        self._pose_source = None
+        if self.odometry is not None and not isinstance(self.odometry, str):
+            self.odometry.reset()
+
+    def _check_pose_source(self, source: str) -> None:
+        """``DataError`` where this step's pose source is not the stream's."""
+        if self._pose_source is None or self._pose_source == source:
+            return
+        if source == "odometry":
+            raise DataError(
+                "step() without a pose in a stream whose scans came with poses: pass a pose to "
+                "every step, or call reset() to start a new stream estimated by odometry"
+            )
+        raise DataError(
+            "step() with a pose in a stream whose poses come from LiDAR odometry (the first "
+            "scans had none): the two frames do not match; pass no pose, or call reset() first"
+        )
+
+    def _odometry_pose(self, points: Any) -> npt.NDArray[np.float64]:
+        """``(4, 4) float64`` LiDAR pose of this scan ``(N, >=4)`` in the stream's first LiDAR
+        frame [m], from the odometry (built here on first use). The points are checked first,
+        so a scan that ``window`` rejects never reaches the odometry's map."""
+        if self.odometry is None:
+            raise DataError(
+                "step() needs a (4, 4) LiDAR pose: this predictor was built with odometry=None "
+                "(pass odometry='auto' or a LidarOdometry to estimate poses from the scans)"
+            )
+        pts = np.asarray(points)
+        if pts.ndim != 2 or pts.shape[1] < 4:
+            raise DataError(f"points must be (N, 4) x, y, z, remission; got {pts.shape}")
+        finite = np.isfinite(pts[:, :4]).all(axis=1)
+        if not finite.any():
+            self.window(points, np.eye(4))  # raises its "no finite point" error
+        if isinstance(self.odometry, str):  # "auto": the first pose-less step builds it
+            from bevmtl.data.odometry import LidarOdometry
+
+            self.odometry = LidarOdometry()
+        return self.odometry.step(pts[finite, :3] if not finite.all() else pts[:, :3])
 
     @property
     def history(self) -> int:
@@ -245,17 +303,25 @@ class StreamingPredictor:
         window = Window("stream", ids, tuple(frames), np.stack(poses), tuple(padded))
         return window, finite
 
-    def step(self, points: Any, pose: Any) -> StreamResult:
+    def step(self, points: Any, pose: Any = None) -> StreamResult:
         """Segment one scan.
 
         Args:
             points: ``(N, 4)`` x, y, z [m] in this scan's LiDAR frame, remission in [0, 1].
             pose: ``(4, 4)`` LiDAR pose of the scan in a fixed world frame (metres), e.g.
-                ``SemanticKITTISequence.poses[i]``.
+                ``SemanticKITTISequence.poses[i]``; None: estimated by the ``odometry`` (in the
+                LiDAR frame of the stream's first scan).
 
         Raises:
-            DataError: see ``window``; the stream history is then unchanged.
+            DataError: see ``window``; a stream mixing posed and pose-less steps; the stream
+                history (and the odometry) is then unchanged.
+            OdometryError: a pose-less step where kiss_icp is not installed.
         """
+        source = "given" if pose is not None else "odometry"
+        self._check_pose_source(source)
+        t_odo = time.perf_counter()
+        if pose is None:
+            pose = self._odometry_pose(points)
         t0 = time.perf_counter()
         window, finite = self.window(points, pose)
         enc = self.encoder.encode_window(window, compensate=self.compensate, out=self._buffer)
@@ -284,7 +350,9 @@ class StreamingPredictor:
         finally:
             torch.set_num_threads(threads)
         self._past.append((window.frames[0], window.poses[0]))
+        self._pose_source = source
         t3 = time.perf_counter()
+        timings = {"odometry": (t0 - t_odo) * 1e3} if source == "odometry" else {}
         return StreamResult(
             decoded=decoded,
             points=points_out,
@@ -292,11 +360,13 @@ class StreamingPredictor:
             cells=cells,
             padded=window.padded,
             timings_ms={
+                **timings,
                 "preprocess": (t1 - t0) * 1e3,
                 "model": (t2 - t1) * 1e3,
                 "decode": (t3 - t2) * 1e3,
             },
             dropped=int(len(finite) - np.count_nonzero(finite)),
+            pose=window.poses[0].copy(),
         )
 
     def write(self, result: StreamResult, meta: Mapping[str, Any], root: Path) -> list[Path]:

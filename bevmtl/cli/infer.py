@@ -6,7 +6,9 @@
     bevmtl-infer --export outputs/export --backend tensorrt --precision fp16 --sequence ...
 
 Scans are fed one at a time, in file order, with their poses (``poses.txt`` + ``calib.txt``), to
-``bevmtl.infer.StreamingPredictor``. With ``--out``, every task writes each scan's prediction
+``bevmtl.infer.StreamingPredictor``; with ``--poses odometry`` no poses are read (nor
+``calib.txt``): the predictor estimates them by LiDAR odometry (KISS-ICP, ``pip install
+"bevmtl[odometry]"``). With ``--out``, every task writes each scan's prediction
 files under ``<out>/sequences/<seq>/`` (``Task.write_predictions``, the files ``bevmtl-eval``
 writes): the motion task ``predictions/NNNNNN.label`` (9 static / 251 moving, one per point of
 the ``.bin``, points outside the grid or non-finite static; what semantic-kitti-api's
@@ -187,6 +189,12 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--threads", type=int, default=None, help="CPU threads for the network")
     ap.add_argument("--device", default="cpu", help="PyTorch device with --ckpt")
     ap.add_argument("--poses-file", default="poses.txt")
+    ap.add_argument(
+        "--poses",
+        choices=("file", "odometry"),
+        default="file",
+        help="pose source: the --poses-file (default) or LiDAR odometry (KISS-ICP) on the scans",
+    )
     ap.add_argument("--limit", type=int, default=None, help="only the first N scans")
     ap.add_argument(
         "--on-error",
@@ -210,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
             args.sequence,
             args.out,
             model=str(args.export or args.ckpt),
+            poses="odometry (KISS-ICP)" if args.poses == "odometry" else args.poses_file,
             on_error=args.on_error,
             history_after_skip="kept",
         )
@@ -220,7 +229,13 @@ def main(argv: list[str] | None = None) -> int:
         # The cheap checks first: no model is loaded and no prediction written for a sequence
         # that cannot run.
         seq = SemanticKITTISequence(args.sequence, poses_file=args.poses_file)
-        poses = seq.poses  # poses.txt (a rigid pose per scan) and calib.txt, checked here
+        if args.poses == "odometry":
+            from bevmtl.data.odometry import require_kiss_icp
+
+            require_kiss_icp()  # the install hint before the model is loaded
+            poses = None
+        else:
+            poses = seq.poses  # poses.txt (a rigid pose per scan) and calib.txt, checked here
         n = len(seq) if args.limit is None else min(len(seq), args.limit)
         if summary is not None:
             summary.data["scans_total"] = n
@@ -238,7 +253,8 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 scan = read_scan(seq.scan_path(i))  # every point of the file, non-finite too
                 t1 = time.perf_counter()
-                result = seg.step(scan, poses[i])  # the stream is unchanged where it raises
+                # the stream is unchanged where it raises; no pose: the odometry estimates it
+                result = seg.step(scan, None if poses is None else poses[i])
             except BEVMTLError as err:
                 if args.on_error == "stop":
                     raise
@@ -276,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{seq.path}: {done} scans ({points} points), {what}; tasks {', '.join(seg.tasks)}")
     if done:
         print(f"  end to end: {done / wall:.1f} frames/s ({1e3 * wall / done:.1f} ms per scan)")
-        for k in ("read", "preprocess", "model", "decode", "write"):
+        for k in ("read", "odometry", "preprocess", "model", "decode", "write"):
             if stages.get(k):
                 print(f"  {k:<10s} median {statistics.median(stages[k]):7.2f} ms")
     if dropped:
