@@ -1,0 +1,301 @@
+"""The real-scan composite validation set (``bevmtl.data.real_composite``, ``bevmtl-composite``,
+``data=real_composite``): real KITTI seq-00 backgrounds, real SemanticKITTI persons walking and cars
+parked, written in the SemanticKITTI layout and scored as bevmtl-eval's predictions are."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pytest
+
+from bevmtl.data.motion import compensate
+from bevmtl.data.real_composite import (
+    BACKGROUND_DIR,
+    BACKGROUND_POSES,
+    BACKGROUND_SEMANTIC,
+    CAR,
+    PERSON,
+    CompositeError,
+    build_real_composite,
+    composite_datamodule,
+    occluded,
+    score_predictions,
+)
+from bevmtl.data.semantickitti import (
+    SemanticKITTISequence,
+    write_predictions,
+)
+from bevmtl.geometry import BEVGrid
+
+pytestmark = pytest.mark.realdata
+
+NUM_SEQUENCES = 2
+
+
+@pytest.fixture(scope="module")
+def composite(
+    shared_data: Path, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, dict[str, Any]]:
+    """A composite of 2 sequences with persons and their 2 twins (seed 5), built once."""
+    root = tmp_path_factory.mktemp("composite") / "real_composite"
+    info = build_real_composite(root, shared_data, seed=5, num_sequences=NUM_SEQUENCES)
+    return root, info
+
+
+def _records(info: dict[str, Any], movers: bool) -> list[dict[str, Any]]:
+    return [s for s in info["sequences"] if s["movers"] == movers]
+
+
+def _sequence(root: Path, name: str) -> SemanticKITTISequence:
+    return SemanticKITTISequence(root / "sequences" / name)
+
+
+def _persons(record: dict[str, Any]) -> list[dict[str, Any]]:
+    return [o for o in record["objects"] if o["moving"]]
+
+
+def test_reads_back_in_the_semantickitti_layout(
+    composite: tuple[Path, dict[str, Any]], shared_data: Path
+) -> None:
+    root, info = composite
+    names = sorted(p.name for p in (root / "sequences").iterdir())
+    assert names == [f"{k:02d}" for k in range(2 * NUM_SEQUENCES)]
+    assert [s["name"] for s in info["sequences"]] == names
+    assert json.loads((root / "composite.json").read_text()) == info
+    background = SemanticKITTISequence(shared_data / BACKGROUND_DIR, poses_file=BACKGROUND_POSES)
+    for name in names:
+        seq = _sequence(root, name)
+        assert len(seq) == 6 and seq.frame_ids == background.frame_ids and seq.has_labels
+        np.testing.assert_allclose(seq.poses, background.poses, atol=1e-9)  # its own poses
+        for i in range(len(seq)):
+            sem, inst = seq.labels(i)
+            assert len(sem) == len(seq.scan(i))
+            assert set(np.unique(sem)) <= {0, BACKGROUND_SEMANTIC, CAR, PERSON}
+            assert not inst[sem == BACKGROUND_SEMANTIC].any()
+
+
+def test_moving_labels_are_the_pasted_persons(composite: tuple[Path, dict[str, Any]]) -> None:
+    root, info = composite
+    warmup = info["warmup_scans"]
+    for record in _records(info, movers=True):
+        seq = _sequence(root, record["name"])
+        persons = _persons(record)
+        assert len(persons) >= 2
+        for i in range(len(seq)):
+            points = seq.scan(i)
+            sem, inst = seq.labels(i)
+            pasted = sum(p["scans"][i]["points"] for p in persons)
+            assert record["scans"][i]["moving_points"] == np.count_nonzero(sem == PERSON)
+            # every pasted person point survived (objects never hide each other); warm-up
+            # scans hold them unlabeled (0), their windows being padded
+            expected = pasted if i >= warmup else 0
+            assert np.count_nonzero(sem == PERSON) == expected
+            for p in persons:
+                mine = inst == p["instance"]
+                assert np.count_nonzero(mine) == p["scans"][i]["points"]
+                assert set(np.unique(sem[mine])) == {PERSON if i >= warmup else 0}
+                centre = np.array(p["scans"][i]["centre_lidar_m"])
+                dist = np.hypot(*(points[mine, :2] - centre[:2]).T)
+                assert dist.max() < 1.0  # where composite.json says it is
+                assert BEVGrid().points_to_cells(points[mine])[2].all()  # in the grid
+
+
+def test_persons_walk_at_real_speeds_after_motion_compensation(
+    composite: tuple[Path, dict[str, Any]],
+) -> None:
+    root, info = composite
+    for record in _records(info, movers=True):
+        seq = _sequence(root, record["name"])
+        poses = seq.poses  # as written: Tr^-1 . P . Tr
+        for p in _persons(record):
+            assert 0.8 <= p["speed_mps"] <= 1.8
+            centroids = []
+            for i in range(len(seq)):
+                _, inst = seq.labels(i)
+                centroids.append(seq.scan(i)[inst == p["instance"]])
+            for k in range(1, len(seq)):
+                prev = compensate(centroids[k - 1], poses[k - 1], poses[k])[:, :3].mean(axis=0)
+                now = centroids[k][:, :3].mean(axis=0)
+                step = float(np.linalg.norm(now - prev))
+                assert 0.08 <= step <= 0.18, (p["instance"], k, step)
+                assert step == pytest.approx(p["step_m"], abs=0.02)
+                # without compensation the ego motion (~0.7 m per scan) would dominate
+                raw = float(np.linalg.norm(now - centroids[k - 1][:, :3].mean(axis=0)))
+                assert raw > 0.3
+
+
+def test_occlusion_removes_what_an_object_hides_and_keeps_the_rest(
+    composite: tuple[Path, dict[str, Any]], shared_data: Path
+) -> None:
+    root, info = composite
+    background = SemanticKITTISequence(shared_data / BACKGROUND_DIR, poses_file=BACKGROUND_POSES)
+    for record in (_records(info, True)[0], _records(info, False)[0]):  # a pair: fast enough
+        seq = _sequence(root, record["name"])
+        for i in range(len(seq)):
+            points = seq.scan(i)
+            sem, inst = seq.labels(i)
+            kept = points[sem == BACKGROUND_SEMANTIC]
+            original = background.scan(i)
+            hidden = np.zeros(len(original), dtype=bool)
+            for o in record["objects"]:
+                obj = points[inst == o["instance"]]
+                # nothing farther than the object in its angular footprint is left
+                assert not occluded(kept, obj).any()
+                assert not occluded(points[inst != o["instance"]], obj).any()
+                hidden |= occluded(original, obj)
+            # the rest of the real scan is kept, unchanged and in file order
+            assert hidden.any()
+            np.testing.assert_array_equal(kept, original[~hidden])
+            assert record["scans"][i]["background_hidden"] == np.count_nonzero(hidden)
+
+
+def test_twins_hold_the_same_scans_without_persons(
+    composite: tuple[Path, dict[str, Any]],
+) -> None:
+    root, info = composite
+    movers, twins = _records(info, True), _records(info, False)
+    assert len(movers) == len(twins) == NUM_SEQUENCES
+    for mover, twin in zip(movers, twins, strict=True):
+        assert not _persons(twin)
+        assert [o for o in mover["objects"] if not o["moving"]] == twin["objects"]  # same cars
+        seq = _sequence(root, twin["name"])
+        for i in range(len(seq)):
+            sem, _ = seq.labels(i)
+            assert not np.isin(sem, [0, PERSON]).any()
+            assert twin["scans"][i]["moving_points"] == 0
+            assert np.count_nonzero(sem == CAR) == sum(
+                o["scans"][i]["points"] for o in twin["objects"]
+            )
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    return {
+        str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()
+    }
+
+
+def test_same_seed_same_bytes_and_atomic_root(shared_data: Path, tmp_path: Path) -> None:
+    a = tmp_path / "a"
+    build_real_composite(a, shared_data, seed=11, num_sequences=1)
+    build_real_composite(tmp_path / "b", shared_data, seed=11, num_sequences=1)
+    build_real_composite(tmp_path / "c", shared_data, seed=12, num_sequences=1)
+    files = _files(a)
+    assert len(files) == 1 + 2 * (6 * 2 + 2)  # composite.json; per sequence scans, labels, txt
+    assert files == _files(tmp_path / "b")
+    assert files != _files(tmp_path / "c")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a", "b", "c"]  # no temporary left
+    with pytest.raises(FileExistsError):
+        build_real_composite(a, shared_data, seed=11, num_sequences=1)
+    assert _files(a) == files
+
+
+def test_bad_sources_name_the_folder(tmp_path: Path) -> None:
+    with pytest.raises(CompositeError, match=r"kitti-odometry-seq00.*not found"):
+        build_real_composite(tmp_path / "out", tmp_path, seed=0)
+    assert not (tmp_path / "out").exists()
+
+
+def _predict(root: Path, preds: Path, rule: Any) -> None:
+    """Write a prediction file for every scan: ``rule(semantic, points) -> moving (N,) bool``."""
+    for seq_dir in sorted((root / "sequences").iterdir()):
+        seq = SemanticKITTISequence(seq_dir)
+        for i in range(len(seq)):
+            sem, _ = seq.labels(i)
+            path = preds / "sequences" / seq.name / "predictions" / f"{seq.frame_ids[i]:06d}.label"
+            write_predictions(path, rule(sem, seq.scan(i)))
+
+
+def test_score_predictions(composite: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+    root, info = composite
+    grid = BEVGrid()
+    movers = {s["name"] for s in _records(info, True)}
+
+    def static(sem: npt.NDArray[np.uint16], _: Any) -> Any:
+        return np.zeros(len(sem), dtype=bool)
+
+    _predict(root, tmp_path / "static", static)
+    scores = score_predictions(root, tmp_path / "static", grid)
+    assert set(scores) == {s["name"] for s in info["sequences"]}
+    for name, s in scores.items():
+        assert s.fp == s.fp_in_grid == 0 and s.fp_per_scan == 0 and s.scans == 6
+        assert s.moving_iou == 0.0 if name in movers else np.isnan(s.moving_iou)
+        if name in movers:
+            assert s.moving == s.fn > 0
+
+    _predict(root, tmp_path / "exact", lambda sem, _: sem == PERSON)
+    for name, s in score_predictions(root, tmp_path / "exact", grid).items():
+        assert s.fp == s.fn == 0
+        assert s.moving_iou == 1.0 if name in movers else np.isnan(s.moving_iou)
+
+    def few(sem: npt.NDArray[np.uint16], points: npt.NDArray[np.float32]) -> Any:
+        moving = sem == PERSON
+        inside = np.flatnonzero((sem == BACKGROUND_SEMANTIC) & grid.points_to_cells(points)[2])
+        moving[inside[:7]] = True  # 7 static points inside the grid
+        outside = np.flatnonzero((sem == BACKGROUND_SEMANTIC) & (points[:, 0] < -5))
+        moving[outside[:3]] = True  # 3 behind the sensor, outside the grid
+        return moving
+
+    _predict(root, tmp_path / "few", few)
+    for name, s in score_predictions(root, tmp_path / "few", grid).items():
+        assert s.fp == 10 * 6 and s.fp_in_grid == 7 * 6 and s.fp_per_scan == 7.0
+        if name in movers:
+            assert s.moving_iou == pytest.approx(s.moving / (s.moving + 60))
+
+    # a missing prediction file is named
+    first = sorted((tmp_path / "few").rglob("*.label"))[0]
+    first.unlink()
+    with pytest.raises(CompositeError, match=first.name):
+        score_predictions(root, tmp_path / "few", grid)
+
+
+def test_cli_build_and_score(
+    composite: tuple[Path, dict[str, Any]],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from bevmtl.cli.composite import main
+
+    root, _ = composite
+    _predict(root, tmp_path / "preds", lambda sem, _: sem == PERSON)
+    assert main(["score", str(root), str(tmp_path / "preds")]) == 0
+    out = capsys.readouterr().out
+    assert "| 00 | yes | 6 |" in out and "| static | no |" in out
+    assert "| all | both | 24 |" in out and "1.000" in out
+    with pytest.raises(SystemExit) as stop:
+        main(["build", str(root)])  # exists: one line, exit 2, nothing read or written
+    assert stop.value.code == 2
+    assert "--overwrite" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # imports Lightning, reads 3 x 6 x 4 real scans
+def test_eval_config_builds_the_composite_data_module(
+    composite: tuple[Path, dict[str, Any]], compose_cfg: Any, tmp_path: Path
+) -> None:
+    from bevmtl.config import build
+    from bevmtl.data.datamodule import BEVDataModule
+
+    root, info = composite
+    overrides = ["ckpt_path=x.ckpt", "data=real_composite", f"data.root={root}", "split=val"]
+    cfg = compose_cfg("eval", overrides, tmp_path)
+    assert cfg.data.root == str(root)
+    dm = build(cfg.data)
+    assert isinstance(dm, BEVDataModule)
+    names = [s["name"] for s in info["sequences"]]
+    assert dm.splits["val"] == names and dm.splits["movers"] == names[:NUM_SEQUENCES]
+    dm.test_split = cfg.split
+    dm.setup("test")
+    dataset = dm.datasets["test"]
+    assert len(dataset) == 6 * len(names)
+    sample = dataset[3]
+    assert tuple(sample["bev"].shape) == (3, 3, *BEVGrid().shape)
+    assert int((sample["motion"] == 1).sum()) > 0  # persons are moving cells
+
+    # the default location and a missing root: the error says how to build it
+    cfg = compose_cfg("eval", ["ckpt_path=x.ckpt", "data=real_composite"], tmp_path)
+    assert cfg.data.root == "data/real_composite"
+    with pytest.raises(CompositeError, match=r"bevmtl-composite build .*missing"):
+        composite_datamodule(str(tmp_path / "missing"))
