@@ -2,29 +2,54 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
 from bevmtl.cli.synth import main as synth_main
-from bevmtl.data import synth
 from bevmtl.data.semantickitti import KITTI_TR_SEQ00, SemanticKITTISequence, read_calib, read_poses
 from bevmtl.data.synth import (
     Boxes,
     SynthConfig,
     SynthSequenceInfo,
+    agents,
     beam_elevations,
     generate_dataset,
     generate_sequence,
+    raycast,
     read_boxes,
+    render,
+    scene,
+    sensor,
     write_boxes,
+    writer,
 )
 
 MOVING_IDS = {252, 253, 254}
 THING_IDS = {10, 30, 31, 252, 253, 254}
-SMALL = {"num_azimuth": 1024, "num_frames": 24, "quiet_stretches": 1, "quiet_length": 6}
+#: The realism features off: exact geometry (flat ground, solid surfaces, one instant per sweep,
+#: exact poses) for the tests of labels, boxes and geometry.
+IDEAL: dict[str, Any] = {
+    "sweep_motion": False,
+    "pose_noise_xyz": 0.0,
+    "pose_noise_rot_deg": 0.0,
+    "terrain_slope": 0.0,
+    "terrain_bumps": 0.0,
+    "foliage_free_path": 0.0,
+    "facade_openings": False,
+    "range_noise": 0.015,
+}
+SMALL: dict[str, Any] = {
+    "num_azimuth": 1024,
+    "num_frames": 24,
+    "quiet_stretches": 1,
+    "quiet_length": 6,
+    **IDEAL,
+}
 
 
 @pytest.fixture(scope="module")
@@ -223,7 +248,7 @@ def test_dataset_layout_and_atomic_sequences(
             raise RuntimeError("disk full")
         write_boxes(path, boxes)
 
-    monkeypatch.setattr(synth, "write_boxes", failing_write)
+    monkeypatch.setattr(writer, "write_boxes", failing_write)
     with pytest.raises(RuntimeError, match="disk full"):
         generate_sequence(tmp_path / "half" / "00", cfg, seed=1)
     assert list((tmp_path / "half").iterdir()) == []  # nothing half-written remains
@@ -448,20 +473,20 @@ def test_pose_compensation_aligns_static_buildings(
     assert np.median(d) < 0.15
 
 
-def _mini_grid() -> synth._RayGrid:
-    return synth._RayGrid(SynthConfig(num_azimuth=720, max_range=100.0))
+def _mini_grid() -> sensor._RayGrid:
+    return sensor._RayGrid(SynthConfig(num_azimuth=720, max_range=100.0))
 
 
-def _cast(prims: dict[int, synth._Prims], grid: synth._RayGrid) -> synth._Hits:
+def _cast(prims: dict[int, raycast._Prims], grid: sensor._RayGrid) -> raycast._Hits:
     n = grid.num_rays
-    hits = synth._Hits(np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros(n))
-    synth._cast(grid, prims, hits, 0, 100.0)
+    hits = raycast._Hits(np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros(n))
+    raycast._cast(grid, prims, hits, 0, 100.0)
     return hits
 
 
 def test_first_hit_occlusion_mini_scene() -> None:
     grid = _mini_grid()
-    b = synth._PrimBuilder()
+    b = raycast._PrimBuilder()
     b.box((10.0, 0.0, -0.9), (4.0, 2.0, 1.6), 0.0, 10, 0.5)  # car, owner 0
     b.box((25.0, 0.0, 3.0), (4.0, 30.0, 12.0), 0.0, 50, 0.3)  # wall behind it, owner 1
     hits = _cast(b.build(), grid)
@@ -486,7 +511,7 @@ def test_first_hit_occlusion_mini_scene() -> None:
 def test_culling_matches_brute_force_and_surfaces() -> None:
     """Windows (wrap-around at +-180 deg, primitives around the sensor) lose no hit."""
     grid = _mini_grid()
-    b = synth._PrimBuilder()
+    b = raycast._PrimBuilder()
     b.box((-20.0, 0.0, 0.0), (2.0, 10.0, 4.0), 0.3, 50, 0.3)  # straddles azimuth +-180 deg
     b.box((0.0, 0.0, 1.0), (60.0, 60.0, 0.4), 0.2, 52, 0.3)  # roof over the sensor
     b.box((0.5, 0.0, -2.0), (14.0, 14.0, 0.8), 0.0, 44, 0.3)  # platform under it
@@ -502,12 +527,12 @@ def test_culling_matches_brute_force_and_surfaces() -> None:
     for kind, p in prims.items():
         prim = np.repeat(np.arange(len(p)), grid.num_rays)
         ray = np.tile(np.arange(grid.num_rays), len(p))
-        sel, t, _ = synth._HITTERS[kind](grid, p, prim, ray)
+        sel, t, _ = raycast._HITTERS[kind](grid, p, prim, ray)
         np.minimum.at(brute, ray[sel], t)
     assert np.isfinite(brute).sum() > 10_000
     np.testing.assert_array_equal(hits.depth, brute)
     # hit points lie on the surface of their primitive
-    offsets = {synth._BOX: 0, synth._CYL: 4, synth._ELL: 7}
+    offsets = {raycast._BOX: 0, raycast._CYL: 4, raycast._ELL: 7}
     pts = (
         np.stack([grid.dx, grid.dy, grid.dz], axis=1)
         * np.where(np.isfinite(hits.depth), hits.depth, 0)[:, None]
@@ -521,11 +546,145 @@ def test_culling_matches_brute_force_and_surfaces() -> None:
                 [c * q[:, 0] + s * q[:, 1], -s * q[:, 0] + c * q[:, 1], q[:, 2]], axis=1
             )
             u = local / p.half[j]
-            if kind == synth._BOX:
+            if kind == raycast._BOX:
                 np.testing.assert_allclose(np.abs(u).max(axis=1), 1.0, atol=1e-9)
-            elif kind == synth._CYL:
+            elif kind == raycast._CYL:
                 on_side = np.hypot(u[:, 0], u[:, 1])
                 assert ((np.abs(on_side - 1) < 1e-9) | (np.abs(u[:, 2] - 1) < 1e-9)).all()
             else:
                 np.testing.assert_allclose((u**2).sum(axis=1), 1.0, atol=1e-9)
     assert (hits.owner == 4 + 2).sum() == 0  # seen from inside: no hit on the big cylinder
+
+
+# ----------------------------------------------------------------------------- realism features
+
+
+def test_walkers_and_cyclists_move_at_real_speeds() -> None:
+    cfg = SynthConfig(num_frames=40, num_azimuth=256, stop_probability=0.0, quiet_stretches=0)
+    scene = render._build_scene(cfg, 11)
+    walk_steps, ride_steps, standing = [], [], 0
+    for a in scene.agents:
+        step = np.linalg.norm(np.diff(a.track, axis=0), axis=1)  # metres per scan
+        moved = step[step > 1e-9]
+        if a.cls == "pedestrian":
+            walk_steps.append(moved)
+            standing += len(moved) == 0
+        elif a.cls == "cyclist":
+            ride_steps.append(moved)
+    walk = np.concatenate(walk_steps)
+    assert len(walk) > 50 and standing > 0
+    assert walk.max() <= 0.18 + 1e-9
+    # 8-18 cm per scan at 10 Hz; only a crossing walker's last step to the kerb is shorter
+    assert np.mean((walk >= 0.08 - 1e-9) & (walk <= 0.18 + 1e-9)) > 0.95
+    ride = np.concatenate(ride_steps)
+    assert len(ride) and ride.max() <= 0.6 + 1e-9 and np.median(ride) >= 0.3
+
+
+def test_written_poses_carry_the_configured_noise(tmp_path: Path) -> None:
+    cfg = SynthConfig(num_frames=40, num_azimuth=64, pose_noise_xyz=0.02, pose_noise_rot_deg=0.05)
+    info = generate_sequence(tmp_path / "00", cfg, seed=2)
+    np.testing.assert_allclose(SemanticKITTISequence(info.path).poses, info.poses, atol=1e-9)
+    np.testing.assert_allclose(info.poses[0], np.eye(4), atol=1e-12)
+    err = np.linalg.inv(info.true_poses[1:]) @ info.poses[1:]  # E_i = T_true^-1 . T_written
+    assert np.std(err[:, :3, 3]) == pytest.approx(0.02, rel=0.3)
+    angle = np.degrees(
+        np.arccos(np.clip((np.trace(err[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1))
+    )
+    # the angle of a 3-axis gaussian rotation vector: Maxwell, mean 1.6 sigma
+    assert np.mean(angle) == pytest.approx(1.6 * 0.05, rel=0.3)
+    exact = generate_sequence(
+        tmp_path / "01", dataclasses.replace(cfg, pose_noise_xyz=0.0, pose_noise_rot_deg=0.0), 2
+    )
+    np.testing.assert_array_equal(exact.poses, exact.true_poses)
+    np.testing.assert_allclose(exact.true_poses, info.true_poses, atol=1e-12)
+
+
+def _wall_scene(sweep: bool, speed: float) -> render._Scene:
+    """An ego driving straight along +x at ``speed`` m/s towards a wall at x = 19.75 m."""
+    cfg = SynthConfig(
+        num_frames=3, num_azimuth=720, sweep_motion=sweep, range_noise=0.0, dropout=0.0,
+        facade_openings=False, weak_return_level=0.0,
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    lay = scene._Layout(
+        scene._sample_street(rng, 0, 0.0), scene._sample_street(rng, 1, 500.0), 0.12
+    )
+    n = cfg.num_frames
+    ego = agents._EgoPath(
+        x=np.arange(n, dtype=np.float64) * (speed * 0.1), y=np.zeros(n), yaw=np.zeros(n),
+        street=np.zeros(n, dtype=np.int64), direction=np.ones(n, dtype=np.int64),
+        z=np.full(n, cfg.sensor_height),
+    )  # fmt: skip
+    b = raycast._PrimBuilder()
+    b.box((20.0, 0.0, 3.0), (0.5, 60.0, 10.0), 0.0, 50, 0.5)
+    empty = raycast._PrimBuilder().build()
+    return render._Scene(cfg, 0, lay, ego, b.build(), [], empty, [])
+
+
+@pytest.mark.parametrize("sweep", [True, False])
+def test_sweep_motion_skews_a_static_wall(sweep: bool) -> None:
+    speed = 10.0
+    scan = _wall_scene(sweep, speed).render(1, np.random.default_rng(0))
+    wall = scan.points[scan.semantic == 50].astype(np.float64)
+    az = np.arctan2(wall[:, 1], wall[:, 0])
+    near = np.abs(az) < math.radians(40)
+    slope = np.polyfit(az[near], wall[near, 0], 1)[0]  # metres of x per radian of azimuth
+    # azimuth az is seen az / (2 pi) sweeps before the scan's (forward) time: the ego was
+    # further back, the wall further away: dx/daz = speed / (2 pi scan_rate)
+    expected = speed / (2 * math.pi * 10.0) if sweep else 0.0
+    assert slope == pytest.approx(expected, abs=0.02)
+    np.testing.assert_allclose(wall[np.abs(az) < 0.05, 0], 19.75 - speed * 0.1, atol=0.03)
+
+
+def test_foliage_returns_are_partial_and_inside_the_crown() -> None:
+    grid = _mini_grid()
+    b = raycast._PrimBuilder()
+    b.ellipsoid((8.0, 0.0, 0.0), (2.0, 2.0, 2.0), 0.0, 70, 0.4)
+    prims = b.build()
+    solid = _cast(prims, grid)
+    n = grid.num_rays
+    leafy = raycast._Hits(np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros(n))
+    surf = raycast._Surfaces(np.random.default_rng(0), 0.8, False, 70, 50)
+    raycast._cast(grid, prims, leafy, 0, 100.0, surfaces=surf)
+    hit_solid, hit_leafy = np.isfinite(solid.depth), np.isfinite(leafy.depth)
+    assert hit_solid.sum() > 500
+    assert not (hit_leafy & ~hit_solid).any()
+    share = hit_leafy.sum() / hit_solid.sum()
+    assert 0.5 < share < 0.97  # some rays pass through the crown
+    deeper = leafy.depth[hit_leafy] - solid.depth[hit_leafy]
+    assert (deeper >= 0).all() and deeper.max() < 4.0 + 1e-9
+    assert 0.3 < np.mean(deeper) < 0.9  # returns spread inside the crown
+
+
+def test_facade_windows_recess_or_drop_returns() -> None:
+    grid = _mini_grid()
+    b = raycast._PrimBuilder()
+    b.box((14.0, 0.0, 4.0), (8.0, 40.0, 14.0), 0.0, 50, 0.4)
+    prims = b.build()
+    solid = _cast(prims, grid)
+    n = grid.num_rays
+    holed = raycast._Hits(np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros(n))
+    surf = raycast._Surfaces(np.random.default_rng(0), 0.0, True, 70, 50)
+    raycast._cast(grid, prims, holed, 0, 100.0, surfaces=surf)
+    wall = solid.owner == 0
+    glass = holed.owner == raycast.NO_RETURN
+    recessed = (holed.owner == 0) & (holed.depth > solid.depth + 0.1)
+    assert 0.02 < glass[wall].mean() < 0.3 and 0.01 < recessed[wall].mean() < 0.3
+
+
+@pytest.mark.parametrize(
+    ("text", "value"), [("false", False), ("0", False), ("off", False), ("true", True), ("1", True)]
+)
+def test_cli_set_parses_booleans(text: str, value: bool) -> None:
+    from bevmtl.cli.synth import build_parser, config_from_args
+
+    args = build_parser().parse_args(["root", "--set", f"sweep_motion={text}"])
+    assert config_from_args(args).sweep_motion is value
+
+
+def test_cli_set_rejects_a_bad_boolean() -> None:
+    from bevmtl.cli.synth import build_parser, config_from_args
+
+    args = build_parser().parse_args(["root", "--set", "sweep_motion=maybe"])
+    with pytest.raises(ValueError, match="sweep_motion: expected true or false"):
+        config_from_args(args)

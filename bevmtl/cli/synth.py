@@ -66,6 +66,13 @@ def _convert(name: str, text: str) -> Any:
     if name not in fields:
         raise ValueError(f"unknown SynthConfig field {name!r}; known: {', '.join(fields)}")
     default = fields[name].default
+    if isinstance(default, bool):  # before int: bool is an int subclass
+        low = text.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"SynthConfig.{name}: expected true or false, got {text!r}")
     try:
         if isinstance(default, int):
             return int(text)
