@@ -370,8 +370,11 @@ class MotionSegTask(Task):
         logits = outputs["logits"]
         if logits.ndim != 4 or logits.shape[1] != 2:
             raise ValueError(f"expected logits (B, 2, H, W), got {tuple(logits.shape)}")
+        # moving iff its logit beats static's: argmax's decision (ties go to static, the first
+        # index) without argmax's strided reduction over a 2-long axis (24 ms vs 0.3 ms at
+        # 480 x 320 on one core)
         return {
-            "moving": logits.argmax(dim=1) == MOVING,
+            "moving": logits[:, MOVING] > logits[:, STATIC],
             "prob": logits.float().softmax(dim=1)[:, MOVING],
         }
 

@@ -289,6 +289,13 @@ def test_decode_argmax_and_moving_probability():
     assert out["prob"].flatten().tolist() == pytest.approx(expected, rel=1e-6)
 
 
+def test_decode_matches_argmax_on_random_logits_with_ties():
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.randint(-2, 3, (2, 2, 17, 23), generator=gen).float()  # many exact ties
+    out = MotionSegTask(StandInHead()).decode({"logits": logits})
+    assert torch.equal(out["moving"], logits.argmax(dim=1) == 1)
+
+
 def test_metric_collections_per_stage_and_logged_names():
     task = MotionSegTask(StandInHead())
     assert list(task.metrics) == ["train", "val", "test"] and "train" in task.metrics

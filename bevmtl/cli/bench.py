@@ -324,22 +324,47 @@ def bench_export(
         result = run_export(cfg)
         if stream_sequence is None:
             return
-        from bevmtl.data.semantickitti import read_scan
-        from bevmtl.infer import StreamingSegmenter
+        bench_streaming(folder, result.manifest["variants"], stream_sequence, stream_scans, threads)
 
-        seq = SemanticKITTISequence(stream_sequence)
-        n = min(len(seq), stream_scans)
-        print(f"streaming {n} scans of {seq.path} (read + preprocess + network + decode):")
-        for precision in result.manifest["variants"]:
-            seg = StreamingSegmenter.from_export(folder, precision=precision, threads=threads)
-            times = []
+
+def bench_streaming(folder: Path, variants: Any, sequence: Path, scans: int, threads: int) -> None:
+    """End-to-end streaming rate of each exported variant: read the scan, preprocess the
+    window, run the network, decode, write the prediction files; with ``threads == 1`` pinned
+    to one core (the figure is then a one-core figure)."""
+    from bevmtl.data.semantickitti import read_scan
+    from bevmtl.infer import StreamingPredictor
+
+    seq = SemanticKITTISequence(sequence)
+    n = min(len(seq), scans)
+    pin = _pin_one_core() if threads == 1 else f"{threads} threads, not pinned"
+    print(
+        f"streaming {n} scans of {seq.path} ({pin}): read + preprocess + network + decode + write"
+    )
+    stages = ("read", "preprocess", "model", "decode", "write")
+    print("  variant   scans/s  ms/scan  " + "  ".join(f"{k:>10s}" for k in stages))
+    with tempfile.TemporaryDirectory(prefix="bevmtl-bench-stream-") as out:
+        for precision in variants:
+            seg = StreamingPredictor.from_export(folder, precision=precision, threads=threads)
+            totals, parts = [], []
             for i in range(n):
                 t0 = time.perf_counter()
-                seg.step(read_scan(seq.scan_path(i)), seq.poses[i])
-                times.append(time.perf_counter() - t0)
-            steady = times[1:] or times
-            med = statistics.median(steady)
-            print(f"  {precision:<9s} {1 / med:6.1f} frames/s (median {1e3 * med:.1f} ms per scan)")
+                points = read_scan(seq.scan_path(i))
+                t1 = time.perf_counter()
+                res = seg.step(points, seq.poses[i])
+                t2 = time.perf_counter()
+                seg.write(res, {"sequence": "bench", "frame": i}, Path(out))
+                t3 = time.perf_counter()
+                totals.append(t3 - t0)
+                parts.append(
+                    [(t1 - t0) * 1e3, *(res.timings_ms[k] for k in stages[1:4]), (t3 - t2) * 1e3]
+                )
+            steady = slice(1, None) if n > 1 else slice(None)
+            med = statistics.median(totals[steady])
+            cols = np.median(np.asarray(parts[steady]), axis=0)
+            print(
+                f"  {precision:<9s} {1 / med:7.1f}  {1e3 * med:7.1f}  "
+                + "  ".join(f"{v:10.1f}" for v in cols)
+            )
 
 
 def _single_task_models(

@@ -16,6 +16,7 @@ and quantized nodes count right) and its GMAC/s.
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import statistics
@@ -24,10 +25,13 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+
+if TYPE_CHECKING:
+    from bevmtl.models.multitask import MultiTaskModel
 
 __all__ = [
     "LayerRow",
@@ -150,7 +154,7 @@ def _timing(
 
 
 def variant_timings(
-    model: torch.nn.Module,
+    model: MultiTaskModel,
     frame_shape: Sequence[int],
     macs: int,
     sgemm: float,
@@ -182,7 +186,7 @@ def variant_timings(
             rows.append(
                 _timing("pytorch fp32 NCHW", time_call(lambda: model(batch), repeat), macs, sgemm)
             )
-            cl = model.to(memory_format=torch.channels_last)
+            cl = copy.deepcopy(model).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
             rows.append(
                 _timing(
                     "pytorch fp32 channels-last", time_call(lambda: cl(batch), repeat), macs, sgemm
@@ -203,7 +207,6 @@ def variant_timings(
                     "native bf16" if native else "no AVX512-BF16/AMX here: bf16 is emulated",
                 )
             )
-            model.to(memory_format=torch.contiguous_format)
     finally:
         torch.set_num_threads(before)
     if not with_onnx:
@@ -215,14 +218,11 @@ def variant_timings(
         for name, path in onnx_files(graph, folder, calibration).items():
             session = ort_session(path, threads)
             feeds = graph_feeds(session, batch["bev"].numpy())
-            rows.append(
-                _timing(
-                    f"onnxruntime {name}",
-                    time_call(lambda s=session, f=feeds: s.run(None, f), repeat),
-                    macs,
-                    sgemm,
-                )
-            )
+
+            def run(s: Any = session, f: dict[str, np.ndarray] = feeds) -> object:
+                return s.run(None, f)
+
+            rows.append(_timing(f"onnxruntime {name}", time_call(run, repeat), macs, sgemm))
     return rows
 
 

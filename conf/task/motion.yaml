@@ -20,6 +20,10 @@ head:
   single_encoder: false
   joint_features: true
   prior_prob: 0.02
+  # CPU-speed variants (experiment=limoseg_fast); each changes the function, defaults = paper
+  stem: pool          # strided: the per-frame encoders' first block at stride 2
+  upsample: conv      # shuffle: decode to stride 2, pixel-shuffle the logits to full size
+  kernel_size: 5      # 3: every DownBlock's first convolution 3x3
 loss_weights: null
 # auto: the backbone's enc1..enc3 are the current frame's encoder when there is a backbone
 use_backbone_encoder: auto
