@@ -195,6 +195,10 @@ HEAD_VARIANTS = {
     "two_frames": {"num_frames": 2},
     "one_frame": {"num_frames": 1},
     "shared_no_residual": {"shared_encoders": True, "residual": None},
+    "strided_stem": {"stem": "strided"},
+    "shuffle_output": {"upsample": "shuffle"},
+    "fast": {"stem": "strided", "upsample": "shuffle", "kernel_size": 3},
+    "fast_single_encoder": {"stem": "strided", "upsample": "shuffle", "single_encoder": True},
 }
 
 
@@ -260,6 +264,9 @@ def test_motion_head_one_logit_and_prior():
         ({"prior_prob": 1.0}, "prior_prob"),
         ({"single_encoder": True, "current_channels": (8, 16, 32)}, "current_channels"),
         ({"single_encoder": True, "shared_encoders": True}, "shared_encoders"),
+        ({"stem": "s2d"}, "stem"),
+        ({"upsample": "bilinear"}, "upsample"),
+        ({"kernel_size": 7}, "kernel_size"),
     ],
 )
 def test_motion_head_argument_errors(kwargs, name):
@@ -289,6 +296,48 @@ def test_default_motion_head_meets_the_papers_budget():
         frames = torch.empty(1, 3, 3, *BEVGrid().shape)
     assert count_macs(head, frames) <= 6e9
     assert fp32_size_mb(head) <= 35.0
+
+
+def test_strided_down_block_macs_and_shape_by_hand():
+    """Both convolutions at stride 2: 5x5 (C_in -> C_out) and 3x3 (C_out -> C_out) on H/2 x W/2
+    cells, a quarter of a DownBlock's MACs."""
+    from bevmtl.models.blocks import StridedDownBlock
+
+    x = torch.rand(1, 3, 32, 64)
+    block, plain = StridedDownBlock(3, 8), DownBlock(3, 8)
+    assert block(x).shape == plain(x).shape == (1, 8, 16, 32)
+    cells = 16 * 32
+    assert count_macs(block, x) == cells * (8 * 3 * 25 + 8 * 8 * 9)
+    assert count_macs(plain, x) == 4 * cells * (8 * 3 * 25 + 8 * 8 * 9)
+
+
+def test_fast_head_has_no_full_resolution_convolution_and_its_macs():
+    """stem=strided + upsample=shuffle: every convolution's output is at stride >= 2; the
+    shuffle puts the 2x2 cells of each stride-2 position back in PixelShuffle's order."""
+    head = MotionSegHead(stem="strided", upsample="shuffle", kernel_size=3).eval()
+    full = []
+    hooks = [
+        m.register_forward_hook(lambda m, i, o: full.append(m) if o.shape[-1] == W else None)
+        for m in head.modules()
+        if isinstance(m, nn.Conv2d | nn.ConvTranspose2d)
+    ]
+    with torch.no_grad():
+        logits = head(torch.rand(1, 3, 3, H, W))["logits"]
+    for h in hooks:
+        h.remove()
+    assert logits.shape == (1, 2, H, W) and full == []
+    assert head.classifier.out_channels == 8 and len(head.decoder) == 4
+    # the prior holds for every one of the 4 cells a position predicts
+    prob = torch.softmax(head.classifier.bias.view(2, 4), 0)[1]
+    assert torch.allclose(prob, torch.full((4,), 0.02))
+    with torch.device("meta"):
+        paper, fast = (
+            MotionSegHead(),
+            MotionSegHead(stem="strided", upsample="shuffle", kernel_size=3),
+        )
+        frames = torch.empty(1, 3, 3, *BEVGrid().shape)
+    assert count_macs(paper, frames) == 4_642_406_400
+    assert count_macs(fast, frames) < 0.56 * count_macs(paper, frames)
 
 
 # ------------------------------------------------------------------------------------ statistics

@@ -30,6 +30,10 @@ range, height, remission, points per ring and missing returns, each with an over
 each of its tasks run alone (``<task> alone``: without the backbone where the task runs without
 one), and prints the multi-task model's cost as a fraction of the single-task models' summed.
 
+``gpu`` times the configured model on a CUDA GPU: PyTorch FP32 and FP16, and TensorRT FP32 /
+FP16 engines built from its ONNX export where TensorRT is installed (``scripts/gpu_check.sh``
+runs it for the LiMoSeg head, the fast head and the multi-task model at the paper's grid).
+
 ``export`` exports a checkpoint (``conf/export.yaml``; overrides as for ``bevmtl-export``) into a
 temporary folder (or ``--out``) and prints the paper's Table 3 for this machine: every variant
 (FP32 PyTorch, FP32/FP16/INT8 onnxruntime, TensorRT and CUDA PyTorch where present) with
@@ -197,6 +201,33 @@ def bench_speed(
             window = np.asarray(cal[0] if cal else np.zeros(frame_shape), np.float32)[None]
             print(f"per-layer profile, onnxruntime {opts.profile}:")
             print(format_layers(layer_profile(path, window, opts.threads), opts.top, sgemm))
+
+
+def bench_gpu(overrides: list[str], device: str, repeat: int, engines: bool) -> None:
+    """CUDA latency of the configured model (``conf/train.yaml`` + overrides): PyTorch FP32 and
+    FP16, and TensorRT FP32/FP16 engines where TensorRT is installed."""
+    import torch
+    from hydra import compose, initialize_config_module
+
+    from bevmtl.config import build
+    from bevmtl.export.speed import device_timings
+    from bevmtl.models.profile import count_macs
+
+    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
+        cfg = compose("train", overrides=["paths.output_dir=.", *overrides])
+    grid = build(cfg.data.grid)
+    t, c = int(cfg.data.num_frames), len(cfg.data.channels)
+    model = build(cfg.model).eval()
+    macs = count_macs(model, ({"bev": torch.rand(1, t, c, *grid.shape)},))
+    name = torch.cuda.get_device_name(0) if torch.cuda.is_available() else device
+    print(
+        f"model: {[n for n, _ in model.named_tasks()]} at {grid.shape[0]}x{grid.shape[1]} "
+        f"cells, T={t}, C={c}, {macs / 1e9:.2f} GMAC; device {name}; torch {torch.__version__}"
+    )
+    print("| variant | median ms | p90 ms | GMAC/s | note |")
+    print("|---|---|---|---|---|")
+    for r in device_timings(model, (t, c, *grid.shape), macs, device, repeat, engines=engines):
+        print(f"| {r.name} | {r.median_ms:.2f} | {r.p90_ms:.2f} | {r.gmacs:.0f} | {r.note} |")
 
 
 def bench_model(
@@ -533,6 +564,11 @@ def main(argv: list[str] | None = None) -> int:
     multi.add_argument("--repeat", type=int, default=20)
     multi.add_argument("--threads", type=int, default=1)
     multi.add_argument("overrides", nargs="*", help="Hydra overrides of experiment=multitask")
+    gpu = sub.add_parser("gpu", help="CUDA FP32/FP16 latency, TensorRT engines where present")
+    gpu.add_argument("--device", default="cuda")
+    gpu.add_argument("--repeat", type=int, default=50)
+    gpu.add_argument("--no-engines", action="store_true", help="skip the TensorRT engines")
+    gpu.add_argument("overrides", nargs="*", help="Hydra overrides, e.g. experiment=multitask")
     exp = sub.add_parser("export", help="Table 3: every exported variant's metrics, latency, size")
     exp.add_argument("--threads", type=int, default=2, help="CPU threads per inference")
     exp.add_argument("--repeat", type=int, default=30, help="timed calls per variant")
@@ -552,6 +588,9 @@ def main(argv: list[str] | None = None) -> int:
             args.stream_sequence,
             args.stream_scans,
         )
+        return 0
+    if args.what == "gpu":
+        bench_gpu(args.overrides, args.device, args.repeat, not args.no_engines)
         return 0
     if args.what == "multitask":
         bench_multitask(args.overrides, args.repeat, args.threads)

@@ -29,6 +29,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+from torch import Tensor
+
+from bevmtl.errors import BEVMTLError
 
 if TYPE_CHECKING:
     from bevmtl.models.multitask import MultiTaskModel
@@ -37,6 +40,7 @@ __all__ = [
     "LayerRow",
     "VariantTiming",
     "bf16_native",
+    "device_timings",
     "format_layers",
     "format_variants",
     "layer_profile",
@@ -271,10 +275,10 @@ def graph_feeds(session: Any, window: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def _graph_macs(path: str | os.PathLike[str]) -> dict[str, int]:
-    """MACs of every ``Conv``/``ConvTranspose`` of an ONNX file, by the node's module path.
-
-    The module path is the node name without its last segment
-    (``/joint.1/joint.1.0/joint.1.0.0/Conv`` -> ``/joint.1/joint.1.0/joint.1.0.0``).
+    """MACs of every ``Conv``/``ConvTranspose`` of an ONNX file, by the node's module path
+    (the node name without its last segment: ``/joint.1/joint.1.0/joint.1.0.0/Conv`` ->
+    ``/joint.1/joint.1.0/joint.1.0.0``), by its output tensor, and by the output tensor of a
+    ReLU right after it (onnxruntime names a fused kernel by either).
     ``Conv``: output cells x weight elements ``N * H_out * W_out * C_out * C_in/g * kh * kw``;
     ``ConvTranspose``: input cells x weight elements. Shapes come from ONNX shape inference and
     the weight initialisers (a QDQ file's weights sit behind a DequantizeLinear: followed).
@@ -299,7 +303,12 @@ def _graph_macs(path: str | os.PathLike[str]) -> dict[str, int]:
         cells = shapes.get(node.output[0] if node.op_type == "Conv" else node.input[0])
         if w not in dims or not cells or len(cells) < 4 or not all(cells):
             continue
-        out[node.name.rsplit("/", 1)[0]] = int(cells[0] * np.prod(cells[2:]) * np.prod(dims[w]))
+        macs = int(cells[0] * np.prod(cells[2:]) * np.prod(dims[w]))
+        out[node.name.rsplit("/", 1)[0]] = macs
+        out[node.output[0]] = macs  # a fused kernel may be named by its output tensor
+    for node in g.node:  # ... or by the output of the ReLU fused into it
+        if node.op_type == "Relu" and node.input[0] in out:
+            out[node.output[0]] = out[node.input[0]]
     return out
 
 
@@ -307,6 +316,9 @@ def _lookup_macs(name: str, macs: Mapping[str, int]) -> int:
     """The MACs of a profiled kernel: its own module path (``.../blocks.0.0.0/Conv_token_50``),
     or the one convolution beside the op it was fused into (``.../blocks.0.0.2/Relu_output``:
     the ReLU's ConvBNReLU holds exactly one convolution)."""
+    tensor = name.removesuffix("_nchwc")
+    if tensor in macs:  # e.g. ".../Relu_output_0_nchwc", "motion_logits_nchwc"
+        return macs[tensor]
     module = name.rsplit("/", 1)[0]
     if module in macs:
         return macs[module]
@@ -410,3 +422,84 @@ def format_layers(rows: Sequence[LayerRow], top: int, sgemm: float) -> str:
     ]
     lines += [row(r) for r in convs[:top]]
     return "\n".join(lines)
+
+
+def device_timings(
+    model: MultiTaskModel,
+    frame_shape: Sequence[int],
+    macs: int,
+    device: str = "cuda",
+    repeat: int = 50,
+    onnx_dir: str | os.PathLike[str] | None = None,
+    engines: bool = True,
+) -> list[VariantTiming]:
+    """Batch-1 latency of a ``MultiTaskModel`` on ``device``: PyTorch FP32 and FP16 (the model
+    cast to half), and, where TensorRT and a CUDA GPU are present (``engines``), FP32 and FP16
+    engines built from the model's ONNX export (written to ``onnx_dir`` or a temporary folder).
+
+    Timing synchronises the device around every call, so each figure is the wall time of one
+    inference from host inputs already on the device to outputs ready on it. ``ratio`` is 0
+    (no SGEMM reference on a GPU); ``gmacs`` is the achieved rate.
+    """
+    from bevmtl.export.graph import DeployableGraph
+    from bevmtl.export.tensorrt import TensorRTBackend, build_engine, tensorrt_status
+
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise BEVMTLError(
+            "device=cuda but torch sees no CUDA GPU (torch.cuda.is_available() is False)"
+        )
+    t, c, h, w = (int(v) for v in frame_shape)
+
+    def sync() -> None:
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+
+    rows = []
+    base = copy.deepcopy(model).eval().to(dev)
+    for name, dtype in (("fp32", torch.float32), ("fp16", torch.float16)):
+        if dtype == torch.float16 and dev.type != "cuda":
+            rows.append(VariantTiming(f"pytorch {name} ({device})", 0, 0, 0, 0, "CUDA only"))
+            continue
+        net = base if dtype == torch.float32 else copy.deepcopy(base).half()
+        batch = {"bev": torch.rand(1, t, c, h, w, device=dev, dtype=dtype)}
+
+        def call(net: Any = net, batch: dict[str, Tensor] = batch) -> object:
+            with torch.no_grad():
+                out = net(batch)
+            sync()
+            return out
+
+        med, p90 = time_call(call, repeat, warmup=5)
+        rows.append(
+            VariantTiming(f"pytorch {name} ({device})", med, p90, macs / (med * 1e-3) / 1e9, 0.0)
+        )
+    ok, why = tensorrt_status()
+    if not engines or not ok:
+        rows.append(VariantTiming("tensorrt", 0, 0, 0, 0, f"skipped: {why}" if engines else ""))
+        return rows
+    graph = DeployableGraph(copy.deepcopy(model).cpu(), (t, c, h, w))
+    with tempfile.TemporaryDirectory(prefix="bevmtl-gpu-") as tmp:
+        folder = Path(onnx_dir) if onnx_dir is not None else Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
+        fp32 = onnx_files(graph, folder, None)["fp32"]
+        frames = np.random.default_rng(0).random((t, c, h, w), dtype=np.float32)
+        for precision in ("fp32", "fp16"):
+            plan = build_engine(fp32, folder / f"model_{precision}.plan", precision)
+            backend = TensorRTBackend(plan, fp32, precision=precision)
+
+            def engine(b: Any = backend) -> object:
+                return b.run(frames)
+
+            med, p90 = time_call(engine, repeat, warmup=5)
+            rows.append(
+                VariantTiming(
+                    f"tensorrt {precision}",
+                    med,
+                    p90,
+                    macs / (med * 1e-3) / 1e9,
+                    0.0,
+                    "host frames in, host outputs out",
+                )
+            )
+    return rows
