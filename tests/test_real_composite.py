@@ -271,6 +271,37 @@ def test_cli_build_and_score(
     assert "--overwrite" in capsys.readouterr().err
 
 
+def test_cli_score_counts_false_positives_inside_the_chosen_grid(
+    composite: tuple[Path, dict[str, Any]],
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Static points marked moving at x = 27..47 m are false positives of the paper's grid
+    (x 0..48 m) and outside grid=near (x 0..25.6 m)."""
+    from bevmtl.cli.composite import main
+
+    root, _ = composite
+
+    def far(sem: npt.NDArray[np.uint16], points: npt.NDArray[np.float32]) -> Any:
+        moving = sem == PERSON
+        pick = (sem == BACKGROUND_SEMANTIC) & (points[:, 0] > 27) & (points[:, 0] < 47)
+        pick &= (np.abs(points[:, 1]) < 9) & (points[:, 2] > -2.5) & (points[:, 2] < 1.0)
+        moving[np.flatnonzero(pick)[:5]] = True
+        return moving
+
+    _predict(root, tmp_path / "preds", far)
+    assert main(["score", str(root), str(tmp_path / "preds"), "--grid", "paper"]) == 0
+    paper = capsys.readouterr().out
+    assert main(["score", str(root), str(tmp_path / "preds"), "--grid", "near"]) == 0
+    near = capsys.readouterr().out
+    assert "x 0..48 m" in paper and "x 0..25.6 m, y -9.6..9.6 m (256 x 192" in near
+    assert "| all | both | 24 |" in near
+    row = {
+        out: next(r for r in out.splitlines() if r.startswith("| all |")) for out in (paper, near)
+    }
+    assert row[paper].endswith("| 5.0 |") and row[near].endswith("| 0.0 |")
+
+
 @pytest.mark.slow  # imports Lightning, reads 3 x 6 x 4 real scans
 def test_eval_config_builds_the_composite_data_module(
     composite: tuple[Path, dict[str, Any]], compose_cfg: Any, tmp_path: Path

@@ -10,7 +10,8 @@ Example::
 the same scans without persons) and ``ROOT/composite.json`` from the real scans under ``--shared``
 (default ``../shared/data``, relative to the current directory; see
 ``bevmtl.data.real_composite``). ``score`` prints per sequence the point-level moving IoU and the
-false-positive points per scan inside the paper's BEV grid.
+false-positive points per scan inside a BEV grid: the paper's, ``--grid NAME`` (conf/grid) or
+the one a checkpoint was trained on (``--ckpt``).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from bevmtl.data.real_composite import (
     total_score,
 )
 from bevmtl.errors import BEVMTLError
+from bevmtl.geometry import BEVGrid
 
 __all__ = ["build_parser", "main"]
 
@@ -56,7 +58,32 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("score", help="score bevmtl-eval predictions on a built composite")
     s.add_argument("root", help="the composite root")
     s.add_argument("predictions", help="bevmtl-eval's predictions_dir (sequences/NN/predictions)")
+    where = s.add_mutually_exclusive_group()
+    where.add_argument(
+        "--ckpt", help="count false positives inside this checkpoint's grid (its data.grid)"
+    )
+    where.add_argument(
+        "--grid", choices=("paper", "near", "small"), help="count them inside conf/grid/NAME"
+    )
     return p
+
+
+def score_grid(ckpt: str | None, name: str | None) -> BEVGrid:
+    """The grid of the false-positive count: the checkpoint's, a ``conf/grid`` preset's, or the
+    paper's (neither given)."""
+    if ckpt is not None:
+        from bevmtl.checkpoint import grid_from_config, read_checkpoint, stored_config
+
+        return grid_from_config(stored_config(read_checkpoint(ckpt), ckpt), f"--ckpt {ckpt}")
+    if name is None:
+        return BEVGrid()
+    import yaml
+
+    import bevmtl.conf
+
+    path = Path(bevmtl.conf.__file__).parent / "grid" / f"{name}.yaml"
+    values = yaml.safe_load(path.read_text())
+    return BEVGrid.from_dict(values)
 
 
 def _fmt(value: float, digits: int = 3) -> str:
@@ -70,11 +97,12 @@ def _row(name: str, kind: str, score: CompositeScore) -> str:
     )
 
 
-def score_table(root: str, predictions: str) -> str:
-    """The markdown table of ``score_predictions`` per sequence, then pooled."""
+def score_table(root: str, predictions: str, grid: BEVGrid | None = None) -> str:
+    """The markdown table of ``score_predictions`` per sequence, then pooled; false positives
+    counted inside ``grid`` (default: the paper's)."""
     info = read_composite_info(root)
     movers = {str(s.get("name")): bool(s.get("movers")) for s in info["sequences"]}
-    scores = score_predictions(root, predictions)
+    scores = score_predictions(root, predictions, grid)
     rows = [
         "| sequence | persons | scans | moving pts | TP | FP | FN | moving IoU | FP/scan in grid |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -121,7 +149,13 @@ def main(argv: list[str] | None = None) -> int:
             )
         print(f"wrote {len(info['sequences'])} sequences and composite.json to {args.root}")
     else:
-        print(score_table(args.root, args.predictions))
+        grid = score_grid(args.ckpt, args.grid)
+        x, y = grid.x_range, grid.y_range
+        print(
+            f"false positives counted inside x {x[0]:g}..{x[1]:g} m, y {y[0]:g}..{y[1]:g} m "
+            f"({grid.shape[0]} x {grid.shape[1]} cells of {grid.resolution:g} m)"
+        )
+        print(score_table(args.root, args.predictions, grid))
     return 0
 
 
