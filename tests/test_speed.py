@@ -53,9 +53,10 @@ def test_graph_macs_of_a_conv_and_a_transposed_conv_by_hand(tmp_path: Path) -> N
 def test_short_names_keep_the_module() -> None:
     from bevmtl.export.speed import _short
 
-    name = "/model/tasks.motion/head/encoders.1/blocks.0/blocks.0.0/blocks.0.0.2/Relu_output_0"
-    assert _short(name) == "encoders.1/blocks.0.0"
-    assert _short("/classifier/Conv") == "classifier"
+    name = "/model/motion/_head/encoders.1/blocks.0/blocks.0.0/blocks.0.0.2/Relu_output_0"
+    assert _short(name) == "motion/encoders.1/blocks.0.0"
+    assert _short("/model/motion/_head/classifier/Conv") == "motion/classifier"
+    assert _short("motion_logits_nchwc") == "motion_logits_nchwc"
 
 
 @pytest.mark.parametrize("head", [{}, {"stem": "strided", "upsample": "shuffle"}])

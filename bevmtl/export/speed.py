@@ -378,16 +378,14 @@ def format_variants(rows: Sequence[VariantTiming], macs: int, sgemm: float) -> s
 
 
 def _short(name: str) -> str:
-    """A profiled node's module, readable: ``/model/tasks.motion/head/encoders.1/blocks.0/
-    blocks.0.0/blocks.0.0.2/Relu_output_0_nchwc`` -> ``encoders.1/blocks.0.0``: the first
-    segment below the wrappers and the module holding the kernel."""
-    parts = [p for p in name.strip("/").split("/")[:-1] if p]
-    wrappers = ("model", "head", "tasks", "backbone")
-    while len(parts) > 1 and (parts[0] in wrappers or parts[0].startswith("tasks.")):
-        parts = parts[1:]
-    if len(parts) <= 1:
-        return parts[0] if parts else name.strip("/")
-    return f"{parts[0]}/{parts[-2] if len(parts) > 2 else parts[-1]}"
+    """A profiled node's module, readable: ``/model/motion/_head/encoders.1/blocks.0/blocks.0.0/
+    blocks.0.0.2/Relu_output_0_nchwc`` -> ``motion/encoders.1/blocks.0.0``: the wrappers
+    (``model``, ``_head``, ``head``) dropped, then the task or top module, the next module and
+    the module holding the kernel."""
+    parts = [p for p in name.strip("/").split("/")[:-1] if p not in ("model", "_head", "head")]
+    if len(parts) <= 3:
+        return "/".join(parts) if parts else name.strip("/")
+    return f"{parts[0]}/{parts[1]}/{parts[-2]}"
 
 
 def format_layers(rows: Sequence[LayerRow], top: int, sgemm: float) -> str:
