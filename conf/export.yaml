@@ -6,7 +6,7 @@
 defaults:
   - paths: default
   - data: synthetic
-  - grid: paper          # data.grid (conf/grid: paper 480 x 320, small 128 x 96)
+  - grid: paper          # data.grid (conf/grid: paper 480 x 320, near 256 x 192, small 128 x 96)
   - export: jetson_xavier
   - export_options@options: default   # conf/export_options: options.<key>=...
   - hydra: default

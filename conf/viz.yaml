@@ -5,7 +5,7 @@
 defaults:
   - paths: default
   - data: synthetic
-  - grid: paper          # data.grid (conf/grid: paper 480 x 320, small 128 x 96)
+  - grid: paper          # data.grid (conf/grid: paper 480 x 320, near 256 x 192, small 128 x 96)
   - augment: none
   - hydra: default
   - _self_

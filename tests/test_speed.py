@@ -145,3 +145,24 @@ def test_bench_model_speed_table_and_profile(tiny_root: Path, capsys: Any) -> No
     for name in ("pytorch fp32 NCHW", "onnxruntime fp32", "onnxruntime int8_cpu"):
         assert f"| {name} |" in out
     assert "per-layer profile, onnxruntime int8_cpu:" in out and "| slowest per MAC |" in out
+
+
+def test_fast_head_exports_within_the_parity_gate(tmp_path: Path) -> None:
+    """stem=strided, upsample=shuffle, kernel_size=3: the ONNX graph (stride-2 convolutions,
+    DepthToSpace for the pixel shuffle) computes what PyTorch does, to the export's 1e-4."""
+    from bevmtl.export.graph import DeployableGraph
+    from bevmtl.export.speed import graph_feeds, onnx_files, ort_session
+
+    model = _tiny_model(stem="strided", upsample="shuffle", kernel_size=3)
+    with torch.no_grad():  # non-trivial batch-norm statistics and weights
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    files = onnx_files(DeployableGraph(model, (T, C, H, W)), tmp_path, None)
+    session = ort_session(files["fp32"], 1)
+    for seed in range(3):
+        window = torch.rand(1, T, C, H, W, generator=torch.Generator().manual_seed(seed))
+        with torch.no_grad():
+            ref = model({"bev": window})["motion"]["logits"].numpy()
+        (got,) = session.run(None, graph_feeds(session, window.numpy()))
+        assert got.shape == ref.shape == (1, 2, H, W)
+        assert float(np.abs(got - ref).max()) <= 1e-4
