@@ -7,7 +7,9 @@ slow.
 
 from __future__ import annotations
 
+import csv
 import json
+import math
 import os
 import subprocess
 import sys
@@ -103,11 +105,18 @@ def test_slurm_launcher_composes() -> None:
 # ----------------------------------------------------------------------------- collector
 
 
-def _fake_run(root: Path, job: int, config: dict[str, object], metrics: dict | None) -> Path:
+def _fake_run(
+    root: Path,
+    job: int,
+    config: dict[str, object],
+    metrics: dict | None,
+    overrides: list[str] | None = None,
+) -> Path:
+    """A Hydra run folder as ``bevmtl-train -m`` leaves it (``metrics=None``: a failed run)."""
     run = root / str(job)
     (run / ".hydra").mkdir(parents=True)
     (run / ".hydra" / "config.yaml").write_text(yaml.safe_dump(config))
-    (run / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump([f"job={job}"]))
+    (run / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(overrides or [f"job={job}"]))
     if metrics is not None:
         (run / "metrics.json").write_text(json.dumps(metrics))
     return run
@@ -256,3 +265,153 @@ def test_ddp_on_two_cpu_processes_matches_one_process(
     for name in ("bev_iou", "bev_iou_skip_empty", "point_iou", "point_iou_in_grid"):
         key = f"val/motion/{name}"
         assert metrics[key] == pytest.approx(single[key], abs=1e-6), key
+
+
+# ------------------------------------------------------------- bevmtl-report --aggregate
+
+
+def _seed_sweep(root: Path) -> None:
+    """Two Table 2 rows x three seeds; the third ``sub`` seed failed. Jobs interleave the rows."""
+    iou = {("mul", 0): 0.5, ("mul", 1): 0.6, ("mul", 2): 0.7, ("sub", 0): 0.2, ("sub", 1): 0.4}
+    job = 0
+    for seed in (0, 1, 2):
+        for residual in ("mul", "sub"):
+            config = {
+                "label": residual,
+                "seed": seed,
+                "paths": {"output_dir": f"out/{job}"},
+                "tasks": {"motion": {"head": {"residual": residual}}},
+            }
+            value = iou.get((residual, seed))
+            metrics = None if value is None else {"val/motion/bev_iou": value, "time/fit_s": 10}
+            run = _fake_run(root, job, config, metrics, [f"seed={seed}", f"job={job}"])
+            if metrics is None:
+                (run / "train.log").write_text("RuntimeError: out of memory\n")
+            job += 1
+
+
+def test_aggregate_mean_std_and_failed_runs(tmp_path: Path) -> None:
+    from bevmtl.cli.report import aggregate, collect
+
+    _seed_sweep(tmp_path)
+    runs = collect(tmp_path)
+    groups = aggregate(runs, ["seed"])
+    # one group per residual, in the order of their first run; seed is no longer a difference
+    assert [g.label for g in groups] == ["mul", "sub"]
+    assert [g.difference for g in groups] == [
+        {"tasks.motion.head.residual": "mul"},
+        {"tasks.motion.head.residual": "sub"},
+    ]
+    assert [[r.job for r in g.runs] for g in groups] == [[0, 2, 4], [1, 3, 5]]
+    assert [(len(g.ok), len(g.runs)) for g in groups] == [(3, 3), (2, 3)]
+
+    mul = groups[0].stats("val/motion/bev_iou")
+    assert mul.n == 3
+    assert mul.mean == pytest.approx(0.6)
+    assert mul.std == pytest.approx(0.1)  # sqrt((0.01 + 0 + 0.01) / 2), ddof=1
+    assert (mul.min, mul.max) == (pytest.approx(0.5), pytest.approx(0.7))
+    # the failed seed is counted above but not in the statistics
+    sub = groups[1].stats("val/motion/bev_iou")
+    assert sub.n == 2 and sub.mean == pytest.approx(0.3)
+    assert sub.std == pytest.approx(math.sqrt(0.02))  # (0.01 + 0.01) / 1
+    assert groups[1].stats("time/fit_s").std == 0.0
+    assert groups[1].stats("not/a/metric").n == 0
+
+
+def test_aggregate_single_ok_run_and_remaining_keys(tmp_path: Path) -> None:
+    from bevmtl.cli.report import aggregate, collect, format_group_markdown
+
+    # seed x lr: aggregating over seed leaves lr as the difference; over both, one group
+    for job, (lr, seed, value) in enumerate([(1, 0, 0.5), (2, 0, 0.25), (1, 1, 0.7)]):
+        config = {"seed": seed, "optimizer": {"lr": lr}}  # no label: overrides name the run
+        _fake_run(tmp_path, job, config, {"val/motion/bev_iou": value})
+    runs = collect(tmp_path)
+    by_seed = aggregate(runs, ["seed"])
+    assert [g.difference for g in by_seed] == [{"optimizer.lr": 1}, {"optimizer.lr": 2}]
+    assert [[r.job for r in g.runs] for g in by_seed] == [[0, 2], [1]]
+    # a label made of the overrides loses the aggregated key's override
+    assert [g.label for g in by_seed] == ["job=0", "job=1"]
+    single = by_seed[1].stats("val/motion/bev_iou")
+    assert single.n == 1 and single.mean == 0.25 and single.std is None
+    md = format_group_markdown(by_seed).splitlines()
+    assert md[0] == "| run | ok / runs | config difference | val/motion/bev_iou |"
+    assert md[2] == "| job=0 | 2 / 2 | optimizer.lr=1 | 0.6000 ± 0.1414 |"
+    assert md[3] == "| job=1 | 1 / 1 | optimizer.lr=2 | 0.2500 |"  # one run: just the value
+
+    both = aggregate(runs, ["seed", "optimizer"])  # a subtree key covers the keys below it
+    assert len(both) == 1 and both[0].difference == {} and len(both[0].runs) == 3
+
+
+def test_aggregate_csv_columns(tmp_path: Path) -> None:
+    from bevmtl.cli.report import aggregate, collect, format_group_csv
+
+    _seed_sweep(tmp_path)
+    groups = aggregate(collect(tmp_path), ["seed"])
+    with_metric = format_group_csv(groups, ["val/motion/bev_iou"])
+    rows = list(csv.DictReader(with_metric.splitlines()))
+    assert list(rows[0]) == [
+        "run",
+        "ok",
+        "runs",
+        "config difference",
+        "jobs",
+        "failed jobs",
+        "val/motion/bev_iou_mean",
+        "val/motion/bev_iou_std",
+        "val/motion/bev_iou_min",
+        "val/motion/bev_iou_max",
+        "val/motion/bev_iou_n",
+    ]
+    mul, sub = rows
+    assert (mul["run"], mul["ok"], mul["runs"]) == ("mul", "3", "3")
+    assert mul["config difference"] == "tasks.motion.head.residual=mul"
+    assert float(mul["val/motion/bev_iou_mean"]) == pytest.approx(0.6)
+    assert float(mul["val/motion/bev_iou_std"]) == pytest.approx(0.1)
+    assert float(mul["val/motion/bev_iou_min"]) == 0.5
+    assert float(mul["val/motion/bev_iou_max"]) == 0.7
+    assert mul["val/motion/bev_iou_n"] == "3"
+    assert (sub["ok"], sub["runs"], sub["jobs"], sub["failed jobs"]) == ("2", "3", "1;3;5", "5")
+    assert sub["val/motion/bev_iou_n"] == "2"
+    # by default the metrics that the runs have
+    header = format_group_csv(groups).splitlines()[0]
+    assert "val/motion/bev_iou_mean" in header and "time/fit_s_max" in header
+
+
+def test_report_main_aggregate_writes_tables(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from bevmtl.cli.report import main as report_main
+
+    _seed_sweep(tmp_path)
+    assert report_main([str(tmp_path), "--aggregate", "seed", "--name", "seeds"]) == 0
+    out = capsys.readouterr().out
+    md = (tmp_path / "seeds.md").read_text()
+    assert md in out and "6 runs in 2 groups, 1 failed" in out
+    lines = md.splitlines()
+    assert len(lines) == 2 + 2
+    assert lines[2].startswith("| mul | 3 / 3 | tasks.motion.head.residual=mul | 0.6000 ± 0.1000")
+    assert lines[3].startswith("| sub | 2 / 3 | tasks.motion.head.residual=sub | 0.3000 ± 0.1414")
+    assert (tmp_path / "seeds.csv").read_text().startswith("run,ok,runs,")
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left
+
+
+def test_aggregate_unknown_key_is_a_one_line_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from bevmtl.cli.report import ReportError, aggregate, collect
+    from bevmtl.cli.report import main as report_main
+    from bevmtl.errors import BEVMTLError
+
+    _seed_sweep(tmp_path)
+    with pytest.raises(ReportError, match=r"--aggregate sede: no run has .* seed") as info:
+        aggregate(collect(tmp_path), ["sede"])
+    assert isinstance(info.value, BEVMTLError) and isinstance(info.value, ValueError)
+    assert "tasks.motion.head.residual" in str(info.value)  # the differing keys are listed
+
+    monkeypatch.delenv("BEVMTL_TRACEBACK", raising=False)
+    with pytest.raises(SystemExit) as exit_info:
+        report_main([str(tmp_path), "--aggregate", "seed", "nope"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("bevmtl-report: error: --aggregate nope: no run")
+    assert not (tmp_path / "results.md").exists()  # nothing written

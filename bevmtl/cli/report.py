@@ -11,12 +11,26 @@ A row per run: its label (the config's ``label``, else its overrides), ``ok`` or
 from the other runs (every flattened key whose value is not the same in all runs), and the
 metrics. The table is printed and written atomically as ``results.md`` and ``results.csv`` in the
 sweep folder.
+
+Repeated runs (the same rows with several seeds) are aggregated with ``--aggregate``:
+
+    bevmtl-train -m 'experiment=glob(ablation_*)' seed=0,1,2
+    bevmtl-report multirun/ablation/2026-12-14_06-00-00 --aggregate seed
+
+Runs that agree on every differing key except the aggregated ones (flattened keys such as
+``seed``) form a group, in the order of their first run. A row per group: its label (the first
+run's, without the overrides of the aggregated keys when it falls back to the overrides),
+``ok / runs``, the configuration that still differs, and per metric ``mean ± std`` over the ok runs
+(sample standard deviation; the bare value for one run). Failed runs are counted, not averaged.
+The CSV has ``<metric>_mean``, ``_std``, ``_min``, ``_max`` and ``_n`` columns. A key that no run
+has is an error.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import difflib
 import io
 import json
 import math
@@ -28,9 +42,22 @@ from typing import Any
 import yaml
 
 from bevmtl.cli.common import cli_errors
+from bevmtl.errors import BEVMTLError
 from bevmtl.fileio import atomic_write_text
 
-__all__ = ["RunResult", "collect", "format_csv", "format_markdown", "main"]
+__all__ = [
+    "GroupResult",
+    "MetricStats",
+    "ReportError",
+    "RunResult",
+    "aggregate",
+    "collect",
+    "format_csv",
+    "format_group_csv",
+    "format_group_markdown",
+    "format_markdown",
+    "main",
+]
 
 #: Metrics shown by default (those a run has; ``best_model_score`` is the monitored metric's best
 #: value, the one the best checkpoint was kept for).
@@ -207,23 +234,225 @@ def format_csv(runs: Sequence[RunResult], metrics: Sequence[str] | None = None) 
     return buf.getvalue()
 
 
+# ----------------------------------------------------------------------------- aggregation
+
+
+class ReportError(BEVMTLError):
+    """A bad request to the report (an ``--aggregate`` key that no run has)."""
+
+
+@dataclass(frozen=True)
+class MetricStats:
+    """One metric over the ok runs of a group.
+
+    Attributes:
+        n: how many ok runs have a finite number for the metric (the others are left out).
+        mean, min, max: over those runs (None when ``n == 0``).
+        std: the sample standard deviation (``ddof=1``; None when ``n < 2``).
+    """
+
+    n: int
+    mean: float | None = None
+    std: float | None = None
+    min: float | None = None
+    max: float | None = None
+
+
+@dataclass
+class GroupResult:
+    """Runs that differ only in the aggregated keys (e.g. the seeds of one Table 2 row).
+
+    Attributes:
+        label: the label of the group's first run (see :func:`aggregate`).
+        difference: the configuration that differs between the groups (the runs' differing keys
+            without the aggregated ones).
+        runs: the group's runs, in job order, failed ones included.
+    """
+
+    label: str
+    difference: dict[str, Any]
+    runs: list[RunResult] = field(default_factory=list)
+
+    @property
+    def ok(self) -> list[RunResult]:
+        """The runs that finished (have a ``metrics.json``)."""
+        return [r for r in self.runs if r.status == "ok"]
+
+    def stats(self, metric: str) -> MetricStats:
+        """``metric`` over the ok runs; failed runs and non-numeric or non-finite values are
+        left out (``n`` says how many values went in)."""
+        values = [
+            float(v)
+            for r in self.ok
+            if isinstance(v := r.metrics.get(metric), int | float)
+            and not isinstance(v, bool)
+            and math.isfinite(v)
+        ]
+        n = len(values)
+        if n == 0:
+            return MetricStats(0)
+        mean = math.fsum(values) / n
+        std = math.sqrt(math.fsum((v - mean) ** 2 for v in values) / (n - 1)) if n > 1 else None
+        return MetricStats(n, mean, std, min(values), max(values))
+
+
+def _is_under(key: str, prefixes: Sequence[str]) -> bool:
+    return any(key == p or key.startswith(f"{p}.") for p in prefixes)
+
+
+def _override_key(override: str) -> str:
+    """The config key of a command-line override (``++seed=1``, ``~seed`` -> ``seed``)."""
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def _group_label(run: RunResult, keys: Sequence[str]) -> str:
+    """The run's label; one made of its overrides loses those of the aggregated keys."""
+    if run.config.get("label"):
+        return run.label
+    rest = [o for o in run.overrides or [] if not _is_under(_override_key(str(o)), keys)]
+    return " ".join(rest) if rest else run.label
+
+
+def _check_keys(runs: Sequence[RunResult], keys: Sequence[str]) -> None:
+    known = {k for r in runs for k in r.config}
+    unknown = [k for k in keys if k not in known]
+    if not unknown:
+        return
+    differing = list(dict.fromkeys(k for r in runs for k in r.difference))
+    hints = difflib.get_close_matches(unknown[0], sorted(known), n=3, cutoff=0.6)
+    few = list(dict.fromkeys([*hints, *differing]))[:8] or sorted(known)[:8]
+    raise ReportError(
+        f"--aggregate {unknown[0]}: no run has this config key (flattened, e.g. "
+        f"tasks.motion.head.residual); known keys include: {', '.join(few)}"
+    )
+
+
+def aggregate(runs: Sequence[RunResult], keys: Sequence[str]) -> list[GroupResult]:
+    """Group the runs of :func:`collect` over the flattened config ``keys`` (e.g. ``["seed"]``).
+
+    Runs that agree on every differing key except ``keys`` (and the keys below them) form one
+    group; the groups keep the order of their first run. The group's label is its first run's
+    ``label``; a label made of the overrides (no ``label`` in the config) leaves out those of the
+    aggregated keys.
+
+    Raises:
+        ReportError: a key that no run's config has (the message lists a few known keys).
+    """
+    _check_keys(runs, keys)
+    groups: dict[tuple[tuple[str, str], ...], GroupResult] = {}
+    for run in runs:
+        rest = {k: v for k, v in run.difference.items() if not _is_under(k, keys)}
+        # repr: values of different types that compare equal (1 and True) stay apart
+        signature = tuple((k, repr(v)) for k, v in rest.items())
+        if signature not in groups:
+            groups[signature] = GroupResult(_group_label(run, keys), rest)
+        groups[signature].runs.append(run)
+    return list(groups.values())
+
+
+def _group_metric_names(groups: Sequence[GroupResult], wanted: Sequence[str] | None) -> list[str]:
+    return _metric_names([r for g in groups for r in g.runs], wanted)
+
+
+def _difference_text(difference: Mapping[str, Any], formatted: bool = True) -> str:
+    def value(v: Any) -> str:
+        return "null" if v is None else (_fmt(v) if formatted else str(v))
+
+    return "; ".join(f"{k}={value(v)}" for k, v in difference.items())
+
+
+def _fmt_stats(stats: MetricStats) -> str:
+    if stats.mean is None:
+        return ""
+    if stats.std is None:
+        return _fmt(stats.mean)
+    return f"{_fmt(stats.mean)} ± {_fmt(stats.std)}"
+
+
+def format_group_markdown(
+    groups: Sequence[GroupResult], metrics: Sequence[str] | None = None
+) -> str:
+    """The aggregated table as Markdown: a row per group, ``mean ± std`` per metric."""
+    names = _group_metric_names(groups, metrics)
+    header = ["run", "ok / runs", "config difference", *names]
+
+    def cell(text: str) -> str:
+        return text.replace("|", "\\|")
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for g in groups:
+        row = [
+            g.label,
+            f"{len(g.ok)} / {len(g.runs)}",
+            _difference_text(g.difference),
+            *(_fmt_stats(g.stats(m)) for m in names),
+        ]
+        lines.append("| " + " | ".join(cell(c) for c in row) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def format_group_csv(groups: Sequence[GroupResult], metrics: Sequence[str] | None = None) -> str:
+    """The aggregated table as CSV: ``<metric>_mean``, ``_std``, ``_min``, ``_max`` and ``_n``
+    per metric (unformatted; empty where undefined), and the job numbers of each group."""
+    names = _group_metric_names(groups, metrics)
+    stat_columns = [f"{m}_{s}" for m in names for s in ("mean", "std", "min", "max", "n")]
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(
+        ["run", "ok", "runs", "config difference", "jobs", "failed jobs", *stat_columns]
+    )
+    for g in groups:
+        values: list[Any] = []
+        for m in names:
+            st = g.stats(m)
+            values += [st.mean, st.std, st.min, st.max, st.n]
+        writer.writerow(
+            [
+                g.label,
+                len(g.ok),
+                len(g.runs),
+                _difference_text(g.difference, formatted=False),
+                ";".join(str(r.job) for r in g.runs),
+                ";".join(str(r.job) for r in g.runs if r.status != "ok"),
+                *values,
+            ]
+        )
+    return buf.getvalue()
+
+
 @cli_errors("bevmtl-report")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bevmtl-report", description=__doc__.splitlines()[0])
     ap.add_argument("sweep_dir", type=Path, help="a Hydra multirun folder (hydra.sweep.dir)")
     ap.add_argument("--metrics", nargs="+", default=None, help="metric names to show")
     ap.add_argument("--name", default="results", help="file name stem of the tables")
+    ap.add_argument(
+        "--aggregate",
+        nargs="+",
+        default=None,
+        metavar="KEY",
+        help="flattened config keys to aggregate over (e.g. seed): a row per group of runs "
+        "that differ only in them, with mean ± std of each metric",
+    )
     args = ap.parse_args(argv)
     try:
         runs = collect(args.sweep_dir)
     except ValueError as err:
         ap.error(str(err))
-    markdown = format_markdown(runs, args.metrics)
-    atomic_write_text(args.sweep_dir / f"{args.name}.md", markdown)
-    atomic_write_text(args.sweep_dir / f"{args.name}.csv", format_csv(runs, args.metrics))
-    print(markdown, end="")
     failed = sum(r.status != "ok" for r in runs)
-    print(f"\n{len(runs)} runs, {failed} failed; wrote {args.sweep_dir / args.name}.md and .csv")
+    if args.aggregate:
+        groups = aggregate(runs, args.aggregate)  # ReportError: one line via cli_errors
+        markdown = format_group_markdown(groups, args.metrics)
+        table_csv = format_group_csv(groups, args.metrics)
+        summary = f"{len(runs)} runs in {len(groups)} groups, {failed} failed"
+    else:
+        markdown = format_markdown(runs, args.metrics)
+        table_csv = format_csv(runs, args.metrics)
+        summary = f"{len(runs)} runs, {failed} failed"
+    atomic_write_text(args.sweep_dir / f"{args.name}.md", markdown)
+    atomic_write_text(args.sweep_dir / f"{args.name}.csv", table_csv)
+    print(markdown, end="")
+    print(f"\n{summary}; wrote {args.sweep_dir / args.name}.md and .csv")
     return 0
 
 
