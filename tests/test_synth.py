@@ -688,3 +688,122 @@ def test_cli_set_rejects_a_bad_boolean() -> None:
     args = build_parser().parse_args(["root", "--set", "sweep_motion=maybe"])
     with pytest.raises(ValueError, match="sweep_motion: expected true or false"):
         config_from_args(args)
+
+
+# ----------------------------------------------------------------------------- realism round 2
+
+
+def test_ego_car_hides_the_rays_that_meet_its_body() -> None:
+    cfg = SynthConfig(num_azimuth=512)
+    grid = sensor._RayGrid(cfg)
+    mask = sensor.ego_car_mask(grid, cfg)
+    # independent check: sample each ray's points within 6 m against the body and roof boxes
+    t = np.linspace(0.01, 6.0, 600)[None, :]
+    px, py, pz = grid.dx[:, None] * t, grid.dy[:, None] * t, grid.dz[:, None] * t
+    h, front = cfg.sensor_height, cfg.ego_car_front
+    body = (
+        (px >= front - cfg.ego_car_length) & (px <= front)
+        & (np.abs(py) <= cfg.ego_car_width / 2)
+        & (pz >= 0.25 - h) & (pz <= cfg.ego_car_height - h)
+    )  # fmt: skip
+    roof = (px >= -0.6) & (px <= 0.5) & (np.abs(py) <= 0.65) & (pz <= cfg.ego_roof_height - h)
+    inside = (body | (roof & (pz >= 0.25 - h))).any(axis=1)
+    assert not (inside & ~mask).any()
+    assert (mask == inside).mean() > 0.99  # 1 cm steps miss only rays grazing an edge
+    rows = mask.reshape(cfg.num_beams, cfg.num_azimuth).mean(axis=1)
+    assert rows[:32].max() == 0.0 and rows[-1] == 1.0 and 0.05 < rows[48] < 0.4
+    assert not sensor.ego_car_mask(grid, dataclasses.replace(cfg, ego_car=False)).any()
+    # rendered: no point from a hidden ray, none inside the body, fewer points within 5 m
+    scene = render._build_scene(cfg, 4)
+    scan = scene.render(0, np.random.default_rng(0))
+    row, col, _ = _grid_index(scan.points, cfg)
+    assert not mask[row * cfg.num_azimuth + col].any()
+    p = scan.points.astype(np.float64)
+    in_body = (
+        (p[:, 0] >= front - cfg.ego_car_length) & (p[:, 0] <= front)
+        & (np.abs(p[:, 1]) <= cfg.ego_car_width / 2) & (p[:, 2] <= cfg.ego_car_height - h)
+    )  # fmt: skip
+    assert not in_body.any()
+    off = render._build_scene(dataclasses.replace(cfg, ego_car=False), 4)
+    near_off = np.linalg.norm(off.render(0, np.random.default_rng(0)).points[:, :3], axis=1) < 5
+    near_on = np.linalg.norm(scan.points[:, :3], axis=1) < 5
+    assert near_on.sum() < 0.6 * near_off.sum()
+
+
+@pytest.mark.parametrize(
+    ("sem", "low", "high"),
+    [(40, 0.22, 0.32), (48, 0.26, 0.36), (72, 0.31, 0.44), (70, 0.28, 0.42), (50, 0.3, 0.5)],
+)
+def test_remission_means_per_material(sem: int, low: float, high: float) -> None:
+    """KITTI seq 08 means: road 0.26, sidewalk 0.30, terrain 0.37, vegetation 0.35, building
+    0.42."""
+    cfg = SynthConfig(num_azimuth=512, num_frames=2)
+    scan = _scan_of(cfg, 7)
+    rem = scan.points[scan.semantic == sem, 3]
+    assert len(rem) > 200
+    assert low < float(rem.mean()) < high
+
+
+def _scan_of(cfg: SynthConfig, seed: int) -> render._Scan:
+    return render._build_scene(cfg, seed).render(1, np.random.default_rng([seed, 1]))
+
+
+def test_remission_piles_up_like_kitti() -> None:
+    scan = _scan_of(SynthConfig(num_azimuth=512, num_frames=2), 7)
+    rem = scan.points[:, 3]
+    assert np.mean(rem < 0.1) < 0.15 and np.mean((rem >= 0.2) & (rem < 0.4)) > 0.45
+    flat = _scan_of(SynthConfig(num_azimuth=512, num_frames=2, remission_incidence=1.0), 7)
+    ground = flat.semantic == 40
+    assert flat.points[ground, 3].mean() < 0.6 * scan.points[scan.semantic == 40, 3].mean()
+
+
+def test_street_greenery_and_verge() -> None:
+    cfg = SynthConfig(num_azimuth=512, num_frames=2)
+    sem = _scan_of(cfg, 9).semantic
+    bare = dataclasses.replace(
+        cfg, verge_width=0.0, front_gardens=0.0, hedge_share=0.0, verge_shrubs=0.0
+    )
+    sem_bare = _scan_of(bare, 9).semantic
+    assert np.mean(sem == 70) > 2 * np.mean(sem_bare == 70)
+    assert np.mean(sem == 72) > np.mean(sem_bare == 72)
+    lay = render._build_scene(cfg, 9).layout
+    u = lay.main.half_width + 0.5 * cfg.verge_width
+    x = np.array([lay.main.junction + 60.0])
+    assert lay.ground_class(x, np.array([lay.main.center + u]))[0] == scene._TERRAIN
+    assert lay.ground_class(x, np.array([lay.main.center + u + 1.5]))[0] == scene._SIDEWALK
+
+
+def test_realism_defaults_deterministic() -> None:
+    cfg = SynthConfig(num_azimuth=256, num_frames=2)
+    a, b = _scan_of(cfg, 3), _scan_of(cfg, 3)
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.semantic, b.semantic)
+    np.testing.assert_array_equal(a.instance, b.instance)
+
+
+def test_sector_copies_lose_no_hit() -> None:
+    """Casting only the sectors a primitive can reach equals casting every sector."""
+    cfg = SynthConfig(num_azimuth=512, num_frames=3, facade_openings=False, foliage_free_path=0.0)
+    sc = render._build_scene(cfg, 5)
+    poses = np.array([sc.ego.pose_at(1 + float(f)) for f in sc._sector_time])
+    idx, mov = sc._active(1)
+    world = sc._frame_prims(sc._static_near(1), idx, mov, 1.0, None)
+    prims, copies = sc._sector_copies(world, idx, 1, poses)
+    n = sc.grid.num_rays
+    culled = raycast._Hits(np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros(n))
+    raycast._cast(sc.grid, prims, culled, 0, cfg.max_range, copies)
+    every, every_copies = {}, {}
+    k = len(poses)
+    for kind, p in world.items():
+        parts = [
+            sc._frame_prims(sc._static_near(1), idx, mov, 1 + float(f), tuple(pose))[kind]
+            for f, pose in zip(sc._sector_time, poses, strict=True)
+        ]
+        every[kind] = raycast._Prims.concat(parts)
+        sec = np.repeat(np.arange(k), len(p))
+        every_copies[kind] = (len(p), np.tile(np.arange(len(p)), k), sc._sectors[sec],
+                              sc._sectors[sec + 1])  # fmt: skip
+    full = raycast._Hits(np.full(n, np.inf), np.full(n, -1, dtype=np.int64), np.zeros(n))
+    raycast._cast(sc.grid, every, full, 0, cfg.max_range, every_copies)
+    np.testing.assert_allclose(culled.depth, full.depth, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(culled.owner, full.owner)

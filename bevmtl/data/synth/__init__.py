@@ -8,7 +8,8 @@ Scene (world frame: z up, road surface at z = 0, metres)
 * A main street along world x and a cross street along world y meet at one four-way junction.
   Each street has two driving lanes (right-hand traffic), bike lanes, parking lanes, raised
   sidewalks (kerb 10-16 cm) and terrain beyond; lane markings are brighter in remission.
-* Buildings (boxes of random length, depth, height and setback, with gaps), fences and bushes in
+* Buildings (boxes of random length, depth, height and setback, with gaps; many behind a front
+  garden and a hedge), a grass verge with shrubs between kerb and sidewalk, fences and bushes in
   the gaps, trees (cylinder trunk + ellipsoid crown), street lamps (pole + arm) and traffic signs
   (pole + plate) along the sidewalks.
 * Things (instance id > 0, consistent across frames): parked cars (10), moving cars (252) in both
@@ -31,13 +32,14 @@ sweep is taken at one instant: the motion of the ego and of the objects during t
 Sensor (LiDAR frame: x forward, y left, z up, metres; mounted 1.73 m above the road)
 -------------------------------------------------------------------------------------
 Rays form an organised grid of ``num_beams`` beams x ``num_azimuth`` azimuth steps (by default
-64 x 2000, which gives about 107k-123k points per scan). Beams cover +2.0 deg to -24.9 deg, by
+64 x 2350, which gives about 115k-125k points per scan). Beams cover +2.0 deg to -24.9 deg, by
 default spaced like the real sensor (``beam_layout="hdl64e"``: an upper block of 32 beams about
 1/3 deg apart and a lower block of 32 about 0.52 deg apart), or uniformly (``"uniform"``).
 Column ``c`` looks at azimuth ``pi - (c + 0.5) * 2 pi / num_azimuth``. Ranges get gaussian noise
 (``range_noise``, more on foliage), returns drop at random (``dropout``, more at long range), and
-remission in [0, 1] follows material albedo, incidence angle and range. The ego car itself is not
-modelled; returns closer than ``min_range`` are dropped.
+remission in [0, 1] follows material albedo, (weakly) incidence angle and range. Rays that meet
+the ego car's own body and roof return nothing (``SynthConfig.ego_car``); returns closer than
+``min_range`` are dropped.
 
 Ray casting is vectorised numpy: each primitive is culled to the beam rows and the contiguous
 (wrapping) azimuth interval it can subtend, only those rays are intersected (slab test for

@@ -302,7 +302,8 @@ class _AgentSampler:
             return False
         f0, f1 = int(near[0]), int(near[-1])
         box = _aabb(xy[f0 : f1 + 1], size[0], size[1], yaw)
-        if _overlap(box, self.ego_aabb[f0 : f1 + 1], 0.5).any():
+        margin = max(self.cfg.car_clearance, 0.5) if cls == "car" else 0.5
+        if _overlap(box, self.ego_aabb[f0 : f1 + 1], margin).any():
             return False
         if avoid_obstacles and len(self.obstacles):
             ext = np.array([box[:, 0].min(), box[:, 1].max(), box[:, 2].min(), box[:, 3].max()])
@@ -392,7 +393,7 @@ class _AgentSampler:
         rng = self.rng
         radius = float(rng.uniform(0.18, 0.24))
         size = (2 * radius, 2 * radius, float(rng.uniform(1.55, 1.9)))
-        rho = float(rng.uniform(0.15, 0.45))
+        rho = float(rng.uniform(0.25, 0.55))
         d = 1 if rng.random() < 0.5 else -1
         if walking and rng.random() < 0.25:  # crossing the road, waiting at both kerbs
             m, st, a = self._spot(0.2, (8.0, 35.0))
@@ -433,6 +434,10 @@ class _AgentSampler:
         return self.agents
 
 
+#: Albedo of a car's cabin (windows) and tyres: KITTI car returns pile up near remission 0.
+_GLASS_RHO = 0.03
+
+
 def _car_size(rng: np.random.Generator) -> tuple[float, float, float]:
     if rng.random() < 0.15:  # vans
         return (
@@ -444,7 +449,13 @@ def _car_size(rng: np.random.Generator) -> tuple[float, float, float]:
 
 
 def _car_rho(rng: np.random.Generator) -> float:
-    return float(rng.uniform(0.05, 0.8))
+    """Albedo of a car's paint: 10 % dark (0.02-0.04), 10 % bright (0.8-1), else 0.15-0.8."""
+    kind = rng.random()
+    if kind < 0.1:
+        return float(rng.uniform(0.02, 0.04))
+    if kind < 0.2:
+        return float(rng.uniform(0.8, 1.0))
+    return float(rng.uniform(0.15, 0.8))
 
 
 def _template(
@@ -463,7 +474,7 @@ def _template(
             (cab_l, width - 0.16, height - top),
             0.0,
             0,
-            0.6 * rho,
+            _GLASS_RHO,
             agent,
         )
         for sx in (1, -1):
@@ -473,7 +484,7 @@ def _template(
                     (0.62, 0.22, 0.62),
                     0.0,
                     0,
-                    0.06,
+                    _GLASS_RHO,
                     agent,
                 )
     elif cls == "pedestrian":

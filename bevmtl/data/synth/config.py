@@ -27,7 +27,9 @@ class SynthConfig:
     """What the synthetic generator builds (plain types, so Hydra can instantiate it).
 
     Sensor:
-        num_beams, num_azimuth: ray grid (rows x columns); 64 x 2000 gives about 122k points.
+        num_beams, num_azimuth: ray grid (rows x columns); 64 x 2350 gives about 120k points
+            like KITTI's (whose ring estimate puts about 1.2 points in each filled cell of a
+            64 x 2048 image).
         beam_layout: ``"hdl64e"`` (two blocks, denser at the top, like the real sensor) or
             ``"uniform"``.
         fov_up_deg, fov_down_deg: elevation of the top and bottom beams, degrees.
@@ -76,16 +78,36 @@ class SynthConfig:
             returns nothing.
         ring_dropout_spread: log-normal sigma of the per-beam factor on ``dropout`` (some rings
             drop many more returns than others, fixed per sequence).
-        weak_return_level: returns whose signal (albedo x incidence / range^2, 1 at 20 m head-on
-            on a white surface) is low are lost with probability ``exp(-signal / level)``: dark,
-            far and grazing surfaces thin out (0: off).
+        weak_return_level: returns whose signal (albedo x (0.05 + 0.95 incidence cosine) / range^2,
+            1 at 20 m head-on on a white surface) is low are lost with probability
+            ``exp(-signal / level)``: dark, far and grazing surfaces (far road) thin out (0: off).
         remission_spread: log-normal sigma of the per-point remission about its material's.
+        remission_incidence: share of the remission that follows the incidence cosine (the rest
+            does not depend on the angle; KITTI's grazing road returns stay bright): remission =
+            albedo x (1 - k + k cos) x range falloff x spread.
+        remission_falloff: relative loss of remission from 0 m to ``max_range`` (linear).
+        ego_car: rays that meet the ego car's own body return nothing (KITTI: the bottom rings
+            are mostly empty). The body is a box ``ego_car_length`` x ``ego_car_width`` from
+            0.25 m to ``ego_car_height`` above the road, its front ``ego_car_front`` metres ahead
+            of the sensor, and a roof 1.1 x 1.3 m under the sensor, ``ego_roof_height`` above
+            the road (metres).
+        verge_width: grass strip (terrain, 72) between the kerb and the sidewalk, metres (0: the
+            sidewalk starts at the kerb).
+        front_gardens: share of the buildings set back 3-9 m behind a hedge, with grass in front.
+        street_trees: probability of a tree at each kerb-side furniture slot (every 7-16 m).
+        verge_shrubs: share of the verge stretches between kerb-side trees and poles planted
+            with low shrubs (0.6-1.3 m high; needs ``verge_width`` > 0.5 m).
+        car_clearance: gap (metres) every car keeps from the ego's keep-out box (10 x 2.2 m around
+            the sensor) in every frame it exists; other agents keep 0.5 m. Cars parked beside the
+            ego's lane or passing it closely are left out.
+        hedge_share: probability that a gap between buildings is closed by a hedge (a row of
+            overlapping bushes) instead of a few bushes.
     """
 
     num_sequences: int = 2
     num_frames: int = 100
     num_beams: int = 64
-    num_azimuth: int = 2000
+    num_azimuth: int = 2350
     beam_layout: str = "hdl64e"
     fov_up_deg: float = 2.0
     fov_down_deg: float = -24.9
@@ -96,8 +118,8 @@ class SynthConfig:
     dropout: float = 0.03
     sensor_height: float = 1.73
     ego_speed: float = 9.0
-    num_parked_cars: int = 16
-    num_moving_cars: int = 12
+    num_parked_cars: int = 6
+    num_moving_cars: int = 6
     num_pedestrians: int = 14
     num_cyclists: int = 5
     walking_fraction: float = 0.6
@@ -115,15 +137,29 @@ class SynthConfig:
     pose_noise_xyz: float = 0.02
     pose_noise_rot_deg: float = 0.05
     sweep_motion: bool = True
-    terrain_slope: float = 0.01
+    terrain_slope: float = 0.03
     terrain_bumps: float = 0.03
     parking_bays: bool = True
     foliage_free_path: float = 0.8
     thin_fences: bool = True
     facade_openings: bool = True
     ring_dropout_spread: float = 0.6
-    weak_return_level: float = 0.008
-    remission_spread: float = 0.25
+    weak_return_level: float = 0.013
+    remission_spread: float = 0.2
+    remission_incidence: float = 0.2
+    remission_falloff: float = 0.1
+    ego_car: bool = True
+    ego_car_length: float = 4.5
+    ego_car_width: float = 1.8
+    ego_car_height: float = 1.05
+    ego_car_front: float = 1.5
+    ego_roof_height: float = 1.45
+    verge_width: float = 1.2
+    front_gardens: float = 0.85
+    street_trees: float = 0.7
+    hedge_share: float = 0.9
+    verge_shrubs: float = 0.7
+    car_clearance: float = 3.5
 
     def __post_init__(self) -> None:
         self.validate()
@@ -176,6 +212,19 @@ class SynthConfig:
             "ring_dropout_spread": (0.0, 3.0),
             "weak_return_level": (0.0, 1.0),
             "remission_spread": (0.0, 2.0),
+            "remission_incidence": (0.0, 1.0),
+            "remission_falloff": (0.0, 0.9),
+            "ego_car_length": (0.0, 20.0),
+            "ego_car_width": (0.0, 5.0),
+            "ego_car_height": (0.0, 10.0),
+            "ego_car_front": (0.0, 20.0),
+            "ego_roof_height": (0.0, 10.0),
+            "verge_width": (0.0, 3.0),
+            "front_gardens": (0.0, 1.0),
+            "street_trees": (0.0, 1.0),
+            "hedge_share": (0.0, 1.0),
+            "car_clearance": (0.0, 50.0),
+            "verge_shrubs": (0.0, 1.0),
         }
         for name, (lo, hi) in floats.items():
             value = getattr(self, name)
@@ -194,11 +243,16 @@ class SynthConfig:
                 f"SynthConfig.min_range ({self.min_range}) must be below max_range "
                 f"({self.max_range})"
             )
-        for name in ("sweep_motion", "parking_bays", "thin_fences", "facade_openings"):
+        for name in ("sweep_motion", "parking_bays", "thin_fences", "facade_openings", "ego_car"):
             value = getattr(self, name)
             if value not in (0, 1) or not isinstance(value, bool | int | np.integer):
                 raise ValueError(f"SynthConfig.{name} must be a bool, got {value!r}")
             setattr(self, name, bool(value))  # 0/1 from a command line become bools
+        if self.ego_car and max(self.ego_car_height, self.ego_roof_height) >= self.sensor_height:
+            raise ValueError(
+                "SynthConfig.ego_car_height and ego_roof_height must be below sensor_height "
+                f"({self.sensor_height}) with ego_car"
+            )
         for lo_name, hi_name in (
             ("walk_speed_min", "walk_speed_max"),
             ("cyclist_speed_min", "cyclist_speed_max"),

@@ -271,6 +271,12 @@ def _hit_boxes(grid: _RayGrid, prims: _Prims, prim: I64, ray: I64) -> tuple[I64,
     Returns the pair indices that hit, the range ``t`` (metres) and ``|cos|`` of the incidence
     angle at the hit face.
     """
+    sel, t, _, cos = _box_spans(grid, prims, prim, ray)
+    return sel, t, cos
+
+
+def _box_spans(grid: _RayGrid, prims: _Prims, prim: I64, ray: I64) -> tuple[I64, F64, F64, F64]:
+    """Like ``_hit_boxes``, with the exit range ``t_out`` (metres) after the entry."""
     c, s = np.cos(prims.yaw), np.sin(prims.yaw)
     cx, cy, cz = prims.center.T
     origin = np.stack([-(c * cx + s * cy), s * cx - c * cy, -cz], axis=1)  # sensor, box frame
@@ -293,7 +299,7 @@ def _hit_boxes(grid: _RayGrid, prims: _Prims, prim: I64, ray: I64) -> tuple[I64,
     t = t_near[sel]
     face = np.argmax(np.stack([e[sel] for e in t_in]), axis=0)
     d_face = np.choose(face, [d[sel] for d in local])
-    return sel, t, np.abs(d_face)
+    return sel, t, t_far[sel], np.abs(d_face)
 
 
 def _hit_cylinders(grid: _RayGrid, prims: _Prims, prim: I64, ray: I64) -> tuple[I64, F64, F64]:
@@ -400,16 +406,18 @@ NO_RETURN = -2  # owner of rays absorbed by glass (``_Hits.owner``)
 
 
 def _foliage(
-    grid: _RayGrid, p: _Prims, prim: I64, ray: I64, surf: _Surfaces
+    grid: _RayGrid, p: _Prims, prim: I64, ray: I64, surf: _Surfaces, kind: int = _ELL
 ) -> tuple[I64, F64, F64]:
-    """Ellipsoid hits where foliage scatters: each ray travels an exponential distance (mean
-    ``free_path``, metres) into the crown and returns there, or passes if that is beyond the
-    exit. Solid ellipsoids (other semantics) keep their surface hit."""
-    sel, t, t_out, cos = _ellipsoid_spans(grid, p, prim, ray)
-    leafy = p.sem[prim[sel]] == surf.foliage_sem
-    depth = t + surf.rng.exponential(surf.free_path, len(sel))
-    keep = ~leafy | (depth < t_out)
-    t = np.where(leafy, depth, t)
+    """Ellipsoid (or box: hedges) hits where foliage scatters: each ray travels an exponential
+    distance (mean ``free_path``, metres) into the crown and returns there, or passes if that is
+    beyond the exit. Solid primitives (other semantics) keep their surface hit."""
+    spans = _box_spans if kind == _BOX else _ellipsoid_spans
+    sel, t, t_out, cos = spans(grid, p, prim, ray)
+    leafy = np.flatnonzero(p.sem[prim[sel]] == surf.foliage_sem)
+    depth = t[leafy] + surf.rng.exponential(surf.free_path, len(leafy))
+    keep = np.ones(len(sel), dtype=bool)
+    keep[leafy] = depth < t_out[leafy]
+    t[leafy] = depth
     return sel[keep], t[keep], cos[keep]
 
 
@@ -453,49 +461,55 @@ def _cast(
     hits: _Hits,
     first_owner: int,
     max_range: float,
-    sectors: I64 | None = None,
+    copies: dict[int, tuple[int, I64, I64, I64]] | None = None,
     surfaces: _Surfaces | None = None,
 ) -> dict[int, int]:
     """Intersect LiDAR-frame primitives with the ray grid and keep the nearest hit per ray.
 
     ``hits`` (already holding e.g. the ground) is updated in place. Primitive ``j`` of kind ``k``
     gets owner id ``offsets[k] + j`` with offsets counted from ``first_owner``; returns offsets.
-    ``sectors (K + 1,)``: column bounds of K sweep sectors; then each kind holds K copies of
-    its P primitives, sector-major (copy k as it is during sector k), copy k casts only the
-    columns ``sectors[k] <= c < sectors[k + 1]`` and owner ids count the P originals.
+    ``copies``: per kind ``(P, original (C,), c0 (C,), c1 (C,))`` when ``prims`` holds C copies
+    of P primitives (as each sweep sector sees them): copy j is of primitive ``original[j]``,
+    casts only the columns ``c0[j] <= c < c1[j]`` and owner ids count the P originals.
     ``surfaces`` makes foliage porous and puts windows in facades (absorbed rays get owner
     ``NO_RETURN``).
     """
     offsets: dict[int, int] = {}
-    found: list[tuple[I64, F64, I64, F64]] = []
+    found: list[tuple[int, I64, F64, I64, F64, I64]] = []
     next_owner = first_owner
     for kind in _KINDS:
         p = prims[kind]
         offsets[kind] = next_owner
-        copies = 1 if sectors is None else len(sectors) - 1
-        base = len(p) // copies
+        cols = None
+        original = None
+        if copies is not None:
+            base, original, c0, c1 = copies[kind]
+            cols = (c0, c1)
+        else:
+            base = len(p)
         next_owner += base
         if len(p) == 0:
             continue
-        cols = None
-        if sectors is not None:
-            k = np.arange(len(p)) // base
-            cols = (sectors[k], sectors[k + 1])
         prim, ray = _ray_pairs(grid, p, kind, max_range, cols)
         owner_of = offsets[kind]
-        if kind == _ELL and surfaces is not None and surfaces.free_path > 0:
-            sel, t, cos = _foliage(grid, p, prim, ray, surfaces)
+        if kind != _CYL and surfaces is not None and surfaces.free_path > 0:
+            sel, t, cos = _foliage(grid, p, prim, ray, surfaces, kind)
         else:
             sel, t, cos = _HITTERS[kind](grid, p, prim, ray)
         ray_hit = ray[sel]
-        owner = (prim[sel] if sectors is None else prim[sel] % base) + owner_of
-        if kind == _BOX and surfaces is not None and surfaces.openings:
-            t, through = _facade_glass(grid, p, prim[sel], ray_hit, t, cos, surfaces)
-            owner[through] = NO_RETURN
+        owner = (prim[sel] if original is None else original[prim[sel]]) + owner_of
         np.minimum.at(hits.depth, ray_hit, t)
-        found.append((ray_hit, t, owner, cos))
-    for ray_hit, t, owner, cos in found:
-        win = t == hits.depth[ray_hit]
-        hits.owner[ray_hit[win]] = owner[win]
-        hits.cos[ray_hit[win]] = cos[win]
+        found.append((kind, ray_hit, t, owner, cos, prim[sel]))
+    for kind, ray_hit, t, owner, cos, prim in found:
+        win = np.flatnonzero(t == hits.depth[ray_hit])
+        ray_w, owner_w, cos_w = ray_hit[win], owner[win], cos[win]
+        if kind == _BOX and surfaces is not None and surfaces.openings:
+            # windows only where the facade is the nearest hit: a recess (< 1 m) deepens it
+            t_w, through = _facade_glass(
+                grid, prims[kind], prim[win], ray_w, t[win], cos_w, surfaces
+            )
+            hits.depth[ray_w] = t_w
+            owner_w = np.where(through, NO_RETURN, owner_w)
+        hits.owner[ray_w] = owner_w
+        hits.cos[ray_w] = cos_w
     return offsets

@@ -26,6 +26,7 @@ from bevmtl.data.synth.agents import (
 from bevmtl.data.synth.config import F64, I64, Bool, SynthConfig
 from bevmtl.data.synth.raycast import (
     _KINDS,
+    _bounds,
     _cast,
     _Hits,
     _PrimBuilder,
@@ -48,7 +49,7 @@ from bevmtl.data.synth.scene import (
     _sample_terrain,
     _settle,
 )
-from bevmtl.data.synth.sensor import _RayGrid
+from bevmtl.data.synth.sensor import _RayGrid, ego_car_mask
 
 _FOLIAGE_NOISE = 0.04  # m; extra range noise on tree crowns and bushes (leaves)
 
@@ -64,11 +65,17 @@ class _Scan:
     boxes: Boxes
 
 
-#: Azimuth sectors of a sweep cast each at its own time (``SynthConfig.sweep_motion``): 17 sectors
-#: of 21 deg, 5.9 ms at 10 Hz (the ego at 10 m/s moves 6 cm per sector); odd, so that the
+#: Azimuth sectors of a sweep cast each at its own time (``SynthConfig.sweep_motion``): 9 sectors
+#: of 40 deg, 11 ms at 10 Hz (the ego at 10 m/s moves 11 cm per sector); odd, so that the
 #: forward-looking sector is at the scan's time.
-_SWEEP_SECTORS = 17
+_SWEEP_SECTORS = 9
+#: ``SynthConfig.remission_spread`` per raw semantic id: facades (paint, glass, brick) and
+#: foliage vary more than the ground (KITTI seq 08: buildings spread over 0.1-0.85).
+_SPREAD_SCALE = np.ones(260, dtype=np.float32)
+_SPREAD_SCALE[SEMANTIC["building"]] = 1.8
+_SPREAD_SCALE[SEMANTIC["vegetation"]] = 1.3
 _SIGNAL_RANGE = 20.0  # m; range at which a head-on white surface has signal 1 (weak returns)
+_SIGNAL_FLOOR = 0.05  # share of the signal that does not fall with the incidence cosine
 
 
 @dataclass
@@ -104,6 +111,22 @@ class _Scene:
         srng = np.random.default_rng([self.seed, 3])  # the sensor's own, fixed per sequence
         spread = cfg.ring_dropout_spread
         self._ring_drop = np.exp(spread * srng.standard_normal(cfg.num_beams) - spread**2 / 2)
+        self._ring_drop32 = self._ring_drop.astype(np.float32)
+        blocked = ego_car_mask(self.grid, cfg)  # rays the ego car's body hides
+        self._ego_block = np.flatnonzero(blocked)
+        # rays that may meet the ground within max_range: not hidden, descending faster than
+        # the terrain's slope rises; primitives nearer than the ground's lowest possible range
+        # along a ray hide it (``render``).
+        # Along a ray, the ground (at most kerb + 3 x bumps + slope x range above the road below
+        # the sensor) is no nearer than ``_ground_near`` (metres).
+        drop = cfg.sensor_height - 0.16 - 3.0 * cfg.terrain_bumps - 0.05
+        fall = cfg.terrain_slope - self.grid.dz  # > 0: descends faster than the slope rises
+        near = np.where(fall > 1e-9, max(drop, 0.0) / np.maximum(fall, 1e-9), 0.0)
+        self._ground_rays = ~blocked & (fall > 0) & (near <= cfg.max_range)
+        self._ground_near = near
+        self._dir32 = tuple(
+            d.astype(np.float32) for d in (self.grid.dx, self.grid.dy, self.grid.dz)
+        )
 
     def _sweep_sectors(self) -> None:
         """Sectors ``(c0, c1)`` of columns and their time offsets (frames, in [-0.5, 0.5]) from
@@ -156,7 +179,7 @@ class _Scene:
         idx: I64,
         mov: Bool,
         time: float,
-        pose: tuple[float, float, float, float],
+        pose: tuple[float, float, float, float] | None,
     ) -> dict[int, _Prims]:
         """Primitives at fractional frame ``time`` in the LiDAR frame of the ego ``pose`` (world
         ``x, y, z, yaw``): ``static`` ones and those of the agents ``idx`` at their positions
@@ -185,27 +208,88 @@ class _Scene:
                 )
                 sem = np.where(mov[j], self._sem_moving[tp.agent], self._sem_static[tp.agent])
                 parts.append(dataclasses.replace(tp, center=center, yaw=tp.yaw + yaw, sem=sem))
-            out[kind] = _to_sensor(_Prims.concat(parts), pose)
-        return out
+            out[kind] = _Prims.concat(parts)
+        return out if pose is None else {k: _to_sensor(p, pose) for k, p in out.items()}
 
-    def _surface_range(self, level: float, o: tuple[Any, Any, Any], w: tuple[F64, F64, F64]) -> F64:
-        """Range ``(R,)`` along rays from world origins ``o`` (``x, y, z``, each ``(R,)`` or a
-        number) in world directions ``w`` to the terrain's planar slope lifted by ``level`` metres
-        (bumps: ``_bump_correction``); inf for rays that do not descend onto it."""
+    def _sector_copies(
+        self, world: dict[int, _Prims], idx: I64, i: int, poses: F64
+    ) -> tuple[dict[int, _Prims], dict[int, tuple[int, I64, I64, I64]]]:
+        """The primitives as each sweep sector sees them, only where they can meet its columns.
+
+        ``world``: world-frame primitives at the scan's time ``i`` (the middle sector's), agents
+        ``idx``'s included; ``poses (K, 4)`` the world ego poses of the K sectors. A primitive gets
+        a copy for every sector its azimuth window (seen at the scan's time, widened for 2 m of
+        relative motion and 0.05 rad of ego yaw) overlaps: moved with its agent to the sector's
+        time and put in that sector's LiDAR frame (metres, radians). Returns the copies per kind
+        and, per kind, ``(P, original (C,), first column (C,), end column (C,))`` for ``_cast``.
+        """
+        g = self.grid
+        n_az, k_sec = g.num_azimuth, len(poses)
+        bounds = self._sectors
+        mid = k_sec // 2
+        n = len(idx)
+        times = i + self._sector_time
+        xy, z = self._positions(np.tile(idx, k_sec), np.repeat(times, n))
+        dxy = xy.reshape(k_sec, n, 2) - xy.reshape(k_sec, n, 2)[mid]  # (K, n, 2) agent motion
+        dz = z.reshape(k_sec, n) - z.reshape(k_sec, n)[mid]
+        slot = np.full(len(self.agents) + 1, -1, dtype=np.int64)
+        slot[idx] = np.arange(n)
+        out: dict[int, _Prims] = {}
+        copies: dict[int, tuple[int, I64, I64, I64]] = {}
+        for kind in _KINDS:
+            p = world[kind]
+            ref = _to_sensor(p, tuple(poses[mid]))
+            az_lo, az_hi, full, dmin, _, _, _ = _bounds(ref, kind)
+            margin = np.minimum(2.0 / np.maximum(dmin, 1e-3), np.pi) + 0.05
+            c0 = np.floor((np.pi - az_hi - margin) / g.az_step).astype(np.int64) - 1
+            c1 = np.ceil((np.pi - az_lo + margin) / g.az_step).astype(np.int64) + 1
+            width = c1 - c0
+            every = full | (width >= n_az)
+            c0 %= n_az
+            c1 = c0 + np.minimum(width, n_az)
+            hit = np.zeros((len(p), k_sec), dtype=bool)
+            for shift in (0, n_az):  # the window unwrapped, against each sector and its copy
+                hit |= (c0[:, None] < bounds[None, 1:] + shift) & (
+                    c1[:, None] > bounds[None, :-1] + shift
+                )
+            hit |= every[:, None]
+            orig, sec = np.nonzero(hit)
+            q = p.take(orig)
+            moved = q.agent >= 0
+            j = slot[np.where(moved, q.agent, len(self.agents))]
+            center = q.center.copy()
+            center[moved, :2] += dxy[sec[moved], j[moved]]
+            center[moved, 2] += dz[sec[moved], j[moved]]
+            ex, ey, ez, eyaw = (poses[sec, m] for m in range(4))
+            c, s_ = np.cos(eyaw), np.sin(eyaw)
+            rx, ry = center[:, 0] - ex, center[:, 1] - ey
+            local = np.stack([c * rx + s_ * ry, -s_ * rx + c * ry, center[:, 2] - ez], axis=1)
+            out[kind] = dataclasses.replace(q, center=local, yaw=q.yaw - eyaw)
+            copies[kind] = (len(p), orig, bounds[sec], bounds[sec + 1])
+        return out, copies
+
+    def _surface_range(
+        self, levels: tuple[float, ...], o: tuple[Any, Any, Any], w: tuple[Any, Any, Any]
+    ) -> list[F64]:
+        """Ranges ``(R,)`` (metres) along rays from world origins ``o`` (``x, y, z``, each ``(R,)``
+        or a number) in world directions ``w`` to the terrain's planar slope lifted by each of
+        ``levels`` metres (bumps: ``_ground``); inf for rays that do not descend onto it."""
         lay = self.layout
         ox, oy, oz = o
         wdx, wdy, dz = w
         sx, sy = lay.slope
         dz_eff = dz - sx * wdx - sy * wdy if not lay.flat else dz
         down = dz_eff < -1e-9
-        safe = np.where(down, dz_eff, -1.0)
-        return np.where(down, (sx * ox + sy * oy + level - oz) / safe, np.inf)
+        inv = 1.0 / np.where(down, dz_eff, -1.0)
+        base = (sx * ox + sy * oy - oz) * inv
+        return [np.where(down, base + level * inv, np.inf) for level in levels]
 
-    def _ground(self, poses: F64) -> tuple[_Hits, F64, F64]:
-        """Ground hits (road, parking, sidewalk top, terrain, kerb faces) of rays cast from the
-        world ego ``poses (K, 4)`` (``x, y, z, yaw`` per sweep sector) and the world ``x, y`` of
-        each ray's ground hit ``(R,)``."""
-        g, lay = self.grid, self.layout
+    def _ground(self, poses: F64, rays: I64) -> tuple[F64, I64, F64, F64, F64]:
+        """Ground hits (road, parking, sidewalk top, terrain, kerb faces) of the rays ``rays (M,)``
+        cast from the world ego ``poses (K, 4)`` (``x, y, z, yaw`` per sweep sector): range
+        ``(M,)`` metres (inf: none), owner ``(M,)`` (ground class, -1: none), incidence cosine
+        ``(M,)`` and the world ``x, y (M,)`` of each ray's ground hit (all float32)."""
+        lay = self.layout
         ex: Any
         ey: Any
         ez: Any
@@ -215,26 +299,32 @@ class _Scene:
             ex, ey, ez, eyaw = (float(v) for v in poses[0])
             c, s = math.cos(eyaw), math.sin(eyaw)
         else:
-            ex, ey, ez = (poses[:, j][self._ray_sector] for j in range(3))
-            c, s = np.cos(poses[:, 3])[self._ray_sector], np.sin(poses[:, 3])[self._ray_sector]
-        wdx, wdy = c * g.dx - s * g.dy, s * g.dx + c * g.dy  # ray directions, world axes
-        origin, direction = (ex, ey, ez), (wdx, wdy, g.dz)
-        t_road = self._surface_range(0.0, origin, direction)
-        t_up = self._surface_range(lay.kerb, origin, direction)
-        up_x, up_y = ex + t_up * wdx, ey + t_up * wdy
+            sec = self._ray_sector[rays]
+            p32 = poses.astype(np.float32)
+            ex, ey, ez = (p32[:, j][sec] for j in range(3))
+            c, s = np.cos(p32[:, 3])[sec], np.sin(p32[:, 3])[sec]
+        # float32 (5 um at 90 m, 30 um at 500 m from the origin): half the memory traffic
+        dx, dy, dz = self._dir32[0][rays], self._dir32[1][rays], self._dir32[2][rays]
+        n = len(rays)
+        wdx, wdy = c * dx - s * dy, s * dx + c * dy  # ray directions, world axes
+        origin, direction = (ex, ey, ez), (wdx, wdy, dz)
+        t_road, t_up = self._surface_range((0.0, lay.kerb), origin, direction)
         finite = np.isfinite(t_up)
-        cls_up = np.full(g.num_rays, _ROAD, dtype=np.int8)
-        cls_up[finite] = lay.ground_class(up_x[finite], up_y[finite])
+        t_up = np.where(finite, t_up, 0.0)  # no inf x 0 below; ``finite`` says where it is
+        t_road = np.where(finite, t_road, 0.0)
+        up_x, up_y = ex + t_up * wdx, ey + t_up * wdy
+        cls_up = np.full(n, _ROAD, dtype=np.int8)
+        cls_up[finite] = lay.ground_class(up_x[finite], up_y[finite], bays=False)
         raised = finite & ((cls_up == _SIDEWALK) | (cls_up == _TERRAIN))
         rd_x, rd_y = ex + t_road * wdx, ey + t_road * wdy
         over_road = finite & ~raised
-        cls_rd = np.full(g.num_rays, _TERRAIN, dtype=np.int8)
-        cls_rd[over_road] = lay.ground_class(rd_x[over_road], rd_y[over_road])
-        level = (cls_rd == _ROAD) | (cls_rd == _PARKING)
+        cls_rd = np.full(n, _TERRAIN, dtype=np.int8)
+        cls_rd[over_road] = lay.ground_class(rd_x[over_road], rd_y[over_road], bays=False)
+        level = cls_rd == _ROAD  # parking bays are told apart later (``render``)
         kerb = over_road & ~level
         depth = np.where(raised, t_up, np.where(over_road & ~kerb, t_road, np.inf))
         owner = np.where(raised, cls_up, np.where(over_road & ~kerb, cls_rd, -1)).astype(np.int64)
-        cos = np.abs(g.dz).copy()
+        cos = np.abs(dz)
         k = np.flatnonzero(kerb)
         if len(k):
             kx, ky = (ex, ey) if len(poses) == 1 else (ex[k], ey[k])
@@ -247,8 +337,8 @@ class _Scene:
             on = np.flatnonzero(np.isfinite(depth) & ~kerb)
             sx, sy = lay.slope
             bump = lay.base_height(x[on], y[on]) - (sx * x[on] + sy * y[on])
-            depth[on] += bump / (g.dz[on] - sx * wdx[on] - sy * wdy[on])
-        return _Hits(depth, owner, cos), x, y
+            depth[on] += bump / (dz[on] - sx * wdx[on] - sy * wdy[on])
+        return depth, owner, cos, x, y
 
     def _kerb_depth(
         self, t0: F64, t1: F64, wdx: F64, wdy: F64, ex: float | F64, ey: float | F64
@@ -271,7 +361,6 @@ class _Scene:
         idx, mov = self._active(i)
         static = self._static_near(i)
         poses = np.array([self.ego.pose_at(i + float(f)) for f in self._sector_time])  # (K, 4)
-        hits, gx, gy = self._ground(poses)
         surfaces = None
         if cfg.foliage_free_path > 0 or cfg.facade_openings:
             surfaces = _Surfaces(
@@ -281,55 +370,80 @@ class _Scene:
                 foliage_sem=SEMANTIC["vegetation"],
                 facade_sem=SEMANTIC["building"],
             )
-        per_sector = [
-            self._frame_prims(static, idx, mov, i + float(f), tuple(pose))
-            for f, pose in zip(self._sector_time, poses, strict=True)
-        ]
-        prims = per_sector[0]
-        sectors = None
-        if len(per_sector) > 1:  # all sectors' copies in one cast, each on its own columns
-            prims = {k: _Prims.concat([ps[k] for ps in per_sector]) for k in _KINDS}
-            sectors = self._sectors
-        offsets = _cast(g, prims, hits, len(_GROUND_SEM), cfg.max_range, sectors, surfaces)
-        tables = _owner_tables(per_sector[0], offsets, self.agents)
-        in_range = (hits.depth >= cfg.min_range) & (hits.depth <= cfg.max_range)
-        rays = np.flatnonzero(in_range & (hits.owner >= 0))
+        copies = None
+        if len(poses) > 1:  # each sector's copies, cast in one go, each on its own columns
+            world = self._frame_prims(static, idx, mov, float(i), None)
+            prims, copies = self._sector_copies(world, idx, i, poses)
+            ref = world
+        else:
+            prims = self._frame_prims(static, idx, mov, float(i), tuple(poses[0]))
+            ref = prims
+        n_rays = g.num_rays
+        hits = _Hits(np.full(n_rays, np.inf), np.full(n_rays, -1, dtype=np.int64), np.zeros(n_rays))
+        hits.depth[self._ego_block] = 0.0  # the ego car's body: range 0 beats every hit
+        offsets = _cast(g, prims, hits, len(_GROUND_SEM), cfg.max_range, copies, surfaces)
+        # the ground, on the rays where it can be nearer than the primitives and within range
+        cand = np.flatnonzero(self._ground_rays & (hits.depth > self._ground_near))
+        depth, owner, cos, gx, gy = self._ground(poses, cand)
+        win = depth < hits.depth[cand]
+        cand, gx, gy = cand[win], gx[win], gy[win]
+        hits.depth[cand], hits.owner[cand], hits.cos[cand] = depth[win], owner[win], cos[win]
+        tables = _owner_tables(ref, offsets, self.agents)
+        rays = np.flatnonzero((hits.owner >= 0) & (hits.depth <= cfg.max_range))
+        rays = rays[hits.depth[rays] >= cfg.min_range]
         t = hits.depth[rays]
         owner = hits.owner[rays]
         rho = tables["rho"][owner]
-        marked = np.isin(owner, (_ROAD, _PARKING))
-        rho[marked] = np.where(
-            self.layout.lane_marking(gx[rays[marked]], gy[rays[marked]]),
-            _MARKING_RHO,
-            rho[marked],
-        )
-        cos = hits.cos[rays]
-        beam = rays // g.num_azimuth
-        p_drop = np.minimum(
-            cfg.dropout * self._ring_drop[beam] * (1.0 + (t / cfg.max_range) ** 2), 0.95
-        )
+        marked = np.flatnonzero(owner == _ROAD)
+        if len(marked):  # ground hits' world x, y: ``cand`` is sorted, ``rays`` too
+            at = np.searchsorted(cand, rays[marked])
+            mx, my = gx[at], gy[at]
+            bay, lines = self.layout.road_details(mx, my)
+            owner[marked[bay]] = _PARKING
+            rho[marked[bay]] = _GROUND_RHO[_PARKING]
+            rho[marked[lines]] = _MARKING_RHO
+        # per-point draws and factors in float32 (dimensionless; ranges stay float64)
+        cos = hits.cos[rays].astype(np.float32)
+        rho32 = rho.astype(np.float32)
+        t32 = t.astype(np.float32)
+        ring = self._ring_drop32[rays // g.num_azimuth]
+        p_drop = np.minimum(cfg.dropout * ring * (1.0 + np.square(t32 / cfg.max_range)), 0.95)
         if cfg.weak_return_level > 0:
-            signal = rho * (0.2 + 0.8 * cos) * (_SIGNAL_RANGE / t) ** 2
-            p_drop = 1.0 - (1.0 - p_drop) * (1.0 - np.exp(-signal / cfg.weak_return_level))
-        keep = rng.random(len(rays)) >= p_drop
-        rays, t, owner, rho, cos = rays[keep], t[keep], owner[keep], rho[keep], cos[keep]
+            signal = (
+                rho32
+                * (_SIGNAL_FLOOR + (1.0 - _SIGNAL_FLOOR) * cos)
+                * np.square(_SIGNAL_RANGE / t32)
+            )
+            p_drop = 1.0 - (1.0 - p_drop) * (1.0 - np.exp(signal * (-1.0 / cfg.weak_return_level)))
+        keep = np.flatnonzero(rng.random(len(rays), dtype=np.float32) >= p_drop)
+        rays, t, owner, rho32, cos, t32 = (
+            rays[keep], t[keep], owner[keep], rho32[keep], cos[keep], t32[keep]
+        )  # fmt: skip
         sem = tables["sem"][owner]
-        noise = rng.standard_normal((2, len(rays)))
+        noise = rng.standard_normal((2, len(rays)), dtype=np.float32)
         sigma: float | F64 = cfg.range_noise
         if cfg.foliage_free_path == 0:  # leaves as a solid surface: noisier
             sigma = np.where(sem == SEMANTIC["vegetation"], sigma + _FOLIAGE_NOISE, sigma)
         r = t + sigma * noise[0]
-        remission = rho * (0.35 + 0.65 * cos) * (1.0 - 0.25 * t / cfg.max_range)
+        k_inc = cfg.remission_incidence
+        remission = rho32 * ((1.0 - k_inc) + k_inc * cos)
+        remission *= 1.0 - (cfg.remission_falloff / cfg.max_range) * t32
         if cfg.remission_spread > 0:
             spread = cfg.remission_spread
-            remission *= np.exp(spread * rng.standard_normal(len(rays)) - spread**2 / 2)
-        remission = np.clip(remission + 0.015 * noise[1], 0.0, 1.0)
-        points = np.stack([g.dx[rays] * r, g.dy[rays] * r, g.dz[rays] * r, remission], axis=1)
+            spread = spread * _SPREAD_SCALE[sem]  # (N,) per material
+            remission *= np.exp(
+                spread * rng.standard_normal(len(rays), dtype=np.float32) - 0.5 * spread * spread
+            )
+        remission += 0.015 * noise[1]
+        np.clip(remission, 0.0, 1.0, out=remission)
+        points = np.empty((len(rays), 4), dtype=np.float32)
+        points[:, 0] = g.dx[rays] * r
+        points[:, 1] = g.dy[rays] * r
+        points[:, 2] = g.dz[rays] * r
+        points[:, 3] = remission
         instance = tables["inst"][owner]
         boxes = self._boxes(i, idx, mov, instance)
-        return _Scan(
-            points.astype(np.float32), sem.astype(np.uint16), instance.astype(np.uint16), boxes
-        )
+        return _Scan(points, sem.astype(np.uint16), instance.astype(np.uint16), boxes)
 
     def _boxes(self, i: int, idx: I64, mov: Bool, instance: I64) -> Boxes:
         """Boxes of the agents ``idx (n,)`` within ``box_range`` of the sensor at frame ``i``, in
@@ -404,9 +518,12 @@ def _build_scene(cfg: SynthConfig, seed: int) -> _Scene:
         np.random.default_rng([seed, 4]), cfg.terrain_slope, cfg.terrain_bumps
     )
     layout.bays, layout.thin_fences = cfg.parking_bays, cfg.thin_fences
+    layout.verge, layout.gardens = cfg.verge_width, cfg.front_gardens
+    layout.trees, layout.hedges = cfg.street_trees, cfg.hedge_share
+    layout.shrubs = cfg.verge_shrubs
     ego.z = layout.base_height(ego.x, ego.y) + cfg.sensor_height
     builder = _PrimBuilder()
-    obstacles = _build_static(rng, layout, builder)
+    obstacles = _build_static(rng, layout, builder, np.random.default_rng([seed, 6]))
     static = builder.build()
     _settle(static, layout)
     quiet = _quiet_windows(rng, cfg)

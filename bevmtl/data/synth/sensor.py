@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import numpy.typing as npt
 
 from bevmtl.data.synth.config import F64, SynthConfig
 
@@ -57,3 +58,51 @@ class _RayGrid:
     @property
     def num_rays(self) -> int:
         return self.num_beams * self.num_azimuth
+
+
+#: The ego car's roof around the sensor (``SynthConfig.ego_car``): from 0.6 m behind to 0.5 m
+#: ahead of the sensor and 0.65 m to each side, metres.
+_ROOF_X, _ROOF_HALF_Y = (-0.6, 0.5), 0.65
+_BODY_BOTTOM = 0.25  # m above the road
+
+
+def _slab_hit(
+    dx: F64, dy: F64, dz: F64, lo: tuple[float, float, float], hi: tuple[float, float, float]
+) -> npt.NDArray[np.bool_]:
+    """Whether rays from the origin along ``(dx, dy, dz) (R,)`` meet the axis-aligned box
+    ``lo..hi`` (LiDAR frame, metres) at a positive range (a ray starting inside counts)."""
+    t_near = np.zeros(len(dx))
+    t_far = np.full(len(dx), np.inf)
+    for d, a, b in ((dx, lo[0], hi[0]), (dy, lo[1], hi[1]), (dz, lo[2], hi[2])):
+        safe = np.where(np.abs(d) < 1e-12, 1e-12, d)
+        t1, t2 = a / safe, b / safe
+        np.maximum(t_near, np.minimum(t1, t2), out=t_near)
+        np.minimum(t_far, np.maximum(t1, t2), out=t_far)
+    return t_near <= t_far
+
+
+def ego_car_mask(grid: _RayGrid, cfg: SynthConfig) -> npt.NDArray[np.bool_]:
+    """``(R,) bool``: rays of ``grid`` that meet the ego car's body or roof (``SynthConfig.
+    ego_car*``), which return nothing. LiDAR frame (x forward, y left, z up), metres: the road
+    is at ``z = -sensor_height``; the body spans ``x`` from ``ego_car_front - ego_car_length``
+    to ``ego_car_front``; all False without ``ego_car``."""
+    if not cfg.ego_car:
+        return np.zeros(grid.num_rays, dtype=bool)
+    h = cfg.sensor_height
+    half_w = cfg.ego_car_width / 2
+    front = cfg.ego_car_front
+    body = _slab_hit(
+        grid.dx,
+        grid.dy,
+        grid.dz,
+        (front - cfg.ego_car_length, -half_w, _BODY_BOTTOM - h),
+        (front, half_w, cfg.ego_car_height - h),
+    )
+    roof = _slab_hit(
+        grid.dx,
+        grid.dy,
+        grid.dz,
+        (_ROOF_X[0], -_ROOF_HALF_Y, _BODY_BOTTOM - h),
+        (_ROOF_X[1], _ROOF_HALF_Y, cfg.ego_roof_height - h),
+    )
+    return body | roof
