@@ -29,6 +29,8 @@ pytestmark = pytest.mark.realdata
 
 KITTI00_POINTS = (124668, 124605, 124478, 124167, 123969, 123924)
 POSES_FILES = ("poses.txt", "poses_icp_derived.txt")
+#: SemanticKITTI's own (SuMa) poses of KITTI 00 scans 0-5: the poses its users have.
+SEMANTICKITTI_POSES = "poses_semantickitti.txt"
 #: Non-ground rule for the overlap checks: the sensor is 1.73 m above the road, so z > -1.4 m in
 #: the LiDAR frame keeps walls, poles, trunks, cars and drops the road surface.
 NON_GROUND_Z = -1.4
@@ -268,3 +270,116 @@ def test_encode_window_equals_compensate_then_encode(kitti00: Path, t: int) -> N
         changed = (raw[k].any(axis=0) != folded.bev[k].any(axis=0)).mean()
         print(f"t={t} frame {k}: occupancy changed by compensation in {changed:.3f} of cells")
         assert changed > 0.05
+
+
+# ------------------------------------------------ SemanticKITTI's poses and seq-08 moving people
+
+
+def test_semantickitti_poses_compensate_better_than_the_official_ones(kitti00: Path) -> None:
+    """SemanticKITTI's poses of KITTI 00 align consecutive real scans as well as the ICP
+    poses derived here and far better than the official ground truth (non-ground BEV IoU of
+    scan t with scan t-1 compensated, t = 1..5; measured 0.550 mean vs 0.410 official)."""
+    grid = BEVGrid()
+    seqs = {
+        n: SemanticKITTISequence(kitti00, poses_file=n) for n in (*POSES_FILES, SEMANTICKITTI_POSES)
+    }
+    scans = [seqs[SEMANTICKITTI_POSES].scan(i) for i in range(6)]
+    mean = {}
+    for name, seq in seqs.items():
+        values = []
+        for t in range(1, 6):
+            moved = compensate(scans[t - 1], seq.poses[t - 1], seq.poses[t])
+            values.append(iou(non_ground_cells(scans[t], grid), non_ground_cells(moved, grid)))
+        mean[name] = float(np.mean(values))
+    assert mean[SEMANTICKITTI_POSES] > mean["poses.txt"] + 0.1
+    assert abs(mean[SEMANTICKITTI_POSES] - mean["poses_icp_derived.txt"]) < 0.02
+    assert mean[SEMANTICKITTI_POSES] > 0.53
+    # the file holds rigid camera poses of the 6 scans, scan 0 at the origin
+    poses = read_poses(kitti00 / SEMANTICKITTI_POSES)
+    assert poses.shape == (6, 4, 4)
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def seq08(shared_data: Path) -> SemanticKITTISequence:
+    return SemanticKITTISequence(shared_data / "semantickitti-seq08-pair" / "sequences" / "08")
+
+
+#: (scan, points, moving-person points per instance) of the seq-08 pair, read off the files.
+SEQ08 = ((720, 126661, {37: 10}), (1500, 126458, {6: 131, 7: 147}))
+
+
+def test_seq08_labels_decode_to_real_moving_people(seq08: SemanticKITTISequence) -> None:
+    """Label decoding on real files: semantic = low 16 bits, instance = high 16 bits; the only
+    moving class in the pair is moving-person (254), which the MOS rule maps to moving."""
+    assert seq08.frame_ids == [720, 1500]
+    lm = MotionLabelMap.default()
+    for i, (frame, num_points, people) in enumerate(SEQ08):
+        assert seq08.frame_ids[i] == frame
+        sem, inst = seq08.labels(i)
+        assert len(sem) == len(inst) == len(seq08.scan(i)) == num_points
+        raw = np.fromfile(seq08.path / "labels" / f"{frame:06d}.label", dtype=np.uint32)
+        np.testing.assert_array_equal(sem, raw & 0xFFFF)
+        np.testing.assert_array_equal(inst, raw >> 16)
+        moving = lm.motion(sem) == 1
+        np.testing.assert_array_equal(moving, sem == 254)
+        ids, counts = np.unique(inst[moving], return_counts=True)
+        assert dict(zip(ids.tolist(), counts.tolist(), strict=True)) == people
+        assert np.all(lm.motion(sem[sem == 0]) == IGNORE)
+
+
+def test_seq08_people_back_project_through_the_bev_grid(seq08: SemanticKITTISequence) -> None:
+    """The two walkers of scan 1500 (12.5 m and 14.8 m away) light moving cells of the paper's
+    grid; the cell mask back-projected to the points (the deployment path) gives every person
+    point moving, and the moving-cell count equals the cells those points fall in."""
+    import torch
+
+    from bevmtl.tasks.motion import points_from_cells
+
+    grid = BEVGrid()
+    points = seq08.scan(1)
+    sem, _ = seq08.labels(1)
+    person = sem == 254
+    rows, cols, inside = grid.points_to_cells(points)
+    assert inside[person].all()  # both walkers are inside 0..48 m x -16..16 m
+    cells = np.where(inside, rows * grid.shape[1] + cols, -1)
+    mask = np.zeros(grid.num_cells, dtype=bool)
+    mask[cells[person]] = True
+    back = points_from_cells(torch.from_numpy(mask.reshape(grid.shape)), torch.from_numpy(cells))
+    back = back.numpy()
+    assert back[person].all()
+    # static points sharing a person's cell are the only others marked moving
+    shared = np.isin(cells, cells[person]) & ~person
+    np.testing.assert_array_equal(back, person | shared)
+    assert int(mask.sum()) == len(np.unique(cells[person])) > 20
+
+
+def test_seq08_prediction_files_score_by_semantic_kitti_rules(
+    seq08: SemanticKITTISequence, tmp_path: Path
+) -> None:
+    """Prediction files written as bevmtl writes them (9 static / 251 moving per point) and
+    read back as semantic-kitti-api's evaluate_mos.py does (moving = raw 251..259, ignore 0/1 of
+    the truth): the true mask scores IoU 1; marking 22 static points moving and missing one
+    walker (147 points) gives the hand-computed IoU 131 / (278 + 22)."""
+    from bevmtl.data.semantickitti import write_predictions
+
+    sem, inst = seq08.labels(1)
+    truth = sem == 254
+    valid = sem > 1  # semantic-kitti-api ignores unlabeled (0) and outlier (1)
+
+    def score(pred_moving: npt.NDArray[np.bool_], name: str) -> float:
+        path = tmp_path / name / "001500.label"
+        write_predictions(path, pred_moving)
+        raw = np.fromfile(path, dtype=np.uint32) & 0xFFFF
+        assert set(np.unique(raw).tolist()) <= {9, 251}
+        pred = (raw >= 251) & (raw <= 259)
+        tp = int((pred & truth & valid).sum())
+        fp = int((pred & ~truth & valid).sum())
+        fn = int((~pred & truth & valid).sum())
+        return tp / (tp + fp + fn)
+
+    assert score(truth, "exact") == 1.0
+    wrong = truth & (inst != 7)  # walker 7 (147 points) missed
+    static = np.flatnonzero(~truth & valid)[:22]
+    wrong[static] = True
+    assert score(wrong, "wrong") == pytest.approx(131 / (278 + 22))
