@@ -6,7 +6,10 @@
 3. evaluates the best checkpoint on the validation sequence (``bevmtl-eval``: metrics table,
    official ``.label`` predictions);
 4. writes BEV pictures of validation windows: frames t, t-1, t-2 as red, green, blue (paper
-   Fig. 1), then each task's panels (ground truth, prediction, errors).
+   Fig. 1), then each task's panels (ground truth, prediction, errors);
+5. where ``data/real_composite`` exists (``bevmtl-composite build``: real KITTI scans with real
+   walkers pasted in), scores the checkpoint on it: moving point IoU and false positives per
+   real scan inside the model's grid (``--real-composite ROOT`` for another folder).
 
 Everything goes to ``outputs/main/`` (checkpoints, TensorBoard and CSV logs, ``metrics.md``,
 ``predictions/``, ``bev_*.png``). Extra arguments are Hydra overrides for training, e.g.
@@ -83,8 +86,35 @@ def _pictures(model: Any, dataset: Any, out: Path, count: int) -> list[Path]:
     return written
 
 
-def run(out: Path, overrides: list[str], pictures: int = 3) -> dict[str, Any]:
-    """Train, evaluate and draw; returns the evaluation metrics and the paths written."""
+def _real_composite(ckpt: str, out: Path, root: Path) -> str:
+    """Evaluate ``ckpt`` on the real-scan composite at ``root`` (predictions under
+    ``out/real_composite``) and return the score table: moving point IoU and false positives
+    per scan inside the checkpoint's grid."""
+    from bevmtl.checkpoint import grid_from_config, read_checkpoint, stored_config
+    from bevmtl.cli.composite import score_table
+    from bevmtl.cli.eval import evaluate
+
+    folder = out / "real_composite"
+    cfg = _compose(
+        "eval",
+        [
+            f"ckpt_path={ckpt}",
+            "data=real_composite",
+            f"data.root={root}",
+            f"paths.output_dir={folder}",
+            "split=val",
+        ],
+    )
+    evaluate(cfg)
+    grid = grid_from_config(stored_config(read_checkpoint(ckpt), ckpt), ckpt)
+    return score_table(str(root), str(folder / "predictions"), grid)
+
+
+def run(
+    out: Path, overrides: list[str], pictures: int = 3, composite: Path | None = None
+) -> dict[str, Any]:
+    """Train, evaluate and draw (and score on the real-scan composite at ``composite``, when
+    given); returns the evaluation metrics and the paths written."""
     from bevmtl.cli.eval import evaluate
     from bevmtl.cli.train import train
 
@@ -109,7 +139,9 @@ def run(out: Path, overrides: list[str], pictures: int = 3) -> dict[str, Any]:
     metrics = evaluate(eval_cfg, keep=holder)
     dataset = holder["datamodule"].datasets["test"]
     images = _pictures(holder["module"].model, dataset, out, pictures) if pictures else []
+    real = _real_composite(best, out, composite) if composite is not None else None
     return {
+        "real_composite": real,
         "metrics": metrics,
         "train_seconds": t_train,
         "total_seconds": time.perf_counter() - t0,
@@ -123,11 +155,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bevmtl-preview", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=Path, default=Path("outputs/main"), help="output folder")
     ap.add_argument("--pictures", type=int, default=3, help="validation pictures to draw")
+    ap.add_argument(
+        "--real-composite",
+        type=Path,
+        default=Path("data/real_composite"),
+        help="score on this real-scan composite too, where it exists (bevmtl-composite build)",
+    )
     ap.add_argument("overrides", nargs="*", help="Hydra overrides for training")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     register_resolvers()
-    result = run(args.out.resolve(), args.overrides, args.pictures)
+    composite = args.real_composite if (args.real_composite / "composite.json").is_file() else None
+    result = run(args.out.resolve(), args.overrides, args.pictures, composite)
     m = result["metrics"]
     print()
     print("LiMoSeg on the synthetic validation sequence (BEV moving IoU, point moving IoU):")
@@ -139,6 +178,15 @@ def main(argv: list[str] | None = None) -> int:
     for p in result["pictures"]:
         print(f"picture: {p}")
     print(f"metrics table: {args.out / 'metrics.md'}")
+    if result["real_composite"] is not None:
+        print(f"\non real KITTI scans with real walkers pasted in ({args.real_composite}):")
+        print(result["real_composite"])
+    else:
+        print(
+            f"\nno {args.real_composite}: `bevmtl-composite build {args.real_composite} --shared "
+            "DIR` (DIR holding KITTI 00 and the SemanticKITTI seq-08 pair) scores the model on "
+            "real scans with real walkers"
+        )
     return 0
 
 
