@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import math
 
-import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from bevmtl.models.blocks import ConvBNReLU
@@ -82,30 +80,7 @@ class KeypointHead(nn.Module):
         nn.init.normal_(heat.weight, std=0.001)
 
     def forward(self, features: Tensor) -> dict[str, Tensor]:
-        """``features (B, C_in, H, W)`` -> raw maps (see the module docstring).
-
-        The branches' 3x3 convolutions all read ``features``, so they run as one convolution
-        with their weights concatenated along the outputs (``6 * hidden`` channels), split
-        back per branch for its batch norm, ReLU and 1x1 conv: the same function and the same
-        parameters as six separate branches, but one wide matrix product at full resolution
-        instead of six narrow ones (1.4x faster per MAC on one CPU core; the export folds the
-        concatenated weight into a single convolution).
-        """
+        """``features (B, C_in, H, W)`` -> raw maps (see the module docstring)."""
         if features.ndim != 4:
             raise ValueError(f"features must be (B, C, H, W), got {tuple(features.shape)}")
-        layers = [self._layers(name) for name in self.branches]  # (conv, bn, relu, 1x1 conv)
-        weight = torch.cat([conv.weight for conv, *_ in layers], dim=0)
-        hidden = F.conv2d(features, weight, padding=layers[0][0].padding)
-        parts = hidden.split([conv.out_channels for conv, *_ in layers], dim=1)
-        return {
-            name: out(relu(bn(part)))
-            for name, (_, bn, relu, out), part in zip(self.branches, layers, parts, strict=True)
-        }
-
-    def _layers(self, name: str) -> tuple[nn.Conv2d, nn.Module, nn.Module, nn.Module]:
-        """The 3x3 conv, batch norm, ReLU and 1x1 conv of one branch (``_branch``)."""
-        branch = self.branches[name]
-        assert isinstance(branch, nn.Sequential)
-        stem, out = branch[0], branch[1]
-        assert isinstance(stem, nn.Sequential) and isinstance(stem[0], nn.Conv2d)
-        return stem[0], stem[1], stem[2], out
+        return {name: branch(features) for name, branch in self.branches.items()}

@@ -31,28 +31,6 @@ def _task(**kwargs: object) -> KeypointDetectionTask:
     return KeypointDetectionTask(head, GRID, CLASSES, **kwargs)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("mode", ["train", "eval"])
-def test_keypoint_head_one_wide_conv_equals_six_branches(mode: str) -> None:
-    """The head runs its six 3x3 convolutions as one concatenated convolution: the outputs and
-    the gradients of every branch's weights equal running each branch on its own."""
-    torch.manual_seed(0)
-    head = KeypointHead(in_channels=8, num_classes=3, hidden_channels=8, num_yaw_bins=4)
-    getattr(head, mode)()
-    x = torch.rand(2, 8, 16, 24)
-    fused = head(x)
-    alone = {name: branch(x) for name, branch in head.branches.items()}
-    assert list(fused) == list(alone)
-    for name in fused:
-        assert torch.allclose(fused[name], alone[name], atol=1e-6), name
-    grads = []
-    for out in (fused, alone):
-        head.zero_grad()
-        sum(v.square().sum() for v in out.values()).backward()  # type: ignore[union-attr]
-        grads.append([p.grad.clone() for p in head.parameters() if p.grad is not None])
-    assert len(grads[0]) == len(grads[1]) == len(list(head.parameters()))
-    assert all(torch.allclose(a, b, rtol=1e-4, atol=1e-4) for a, b in zip(*grads, strict=True))
-
-
 def _batch(boxes: list[list[list[float]]], labels: list[list[int]], has: list[bool]) -> dict:
     m = max((len(b) for b in boxes), default=0)
     out = torch.zeros(len(boxes), m, 7)
