@@ -142,11 +142,26 @@ def synthetic_sequence(make_sequence: MakeSequence) -> SyntheticSequence:
 
 @pytest.fixture(scope="session")
 def tiny_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A tiny synthetic dataset (2 sequences x 6 sparse scans, no quiet stretch), made once."""
+    """A tiny synthetic dataset (2 sequences x 6 sparse scans, no quiet stretch), made once.
+
+    Denser traffic than the default (16 parked and 12 moving cars per 100 frames, no clearance
+    around the ego) so that 6 scans hold cars and moving cells in the tiny test grids, and no
+    sweep motion, so that every box holds exactly the points of its object.
+    """
     from bevmtl.data.synth import SynthConfig, generate_dataset
 
     root = tmp_path_factory.mktemp("synth")
-    cfg = SynthConfig(num_sequences=2, num_frames=6, num_azimuth=600, quiet_stretches=0, seed=3)
+    cfg = SynthConfig(
+        num_sequences=2,
+        num_frames=6,
+        num_azimuth=600,
+        quiet_stretches=0,
+        seed=3,
+        num_parked_cars=16,
+        num_moving_cars=12,
+        car_clearance=0.0,
+        sweep_motion=False,
+    )
     generate_dataset(root, cfg)
     return root
 
