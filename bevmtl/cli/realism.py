@@ -28,7 +28,7 @@ from typing import Any
 
 from bevmtl.cli.common import cli_errors
 from bevmtl.data.realism import RealismStatistics, compare, dataset_statistics, format_table
-from bevmtl.data.synth import SynthConfig, generate_dataset
+from bevmtl.data.synth import SynthConfig, generate_dataset, parse_overrides
 from bevmtl.errors import BEVMTLError
 from bevmtl.fileio import atomic_write_text
 
@@ -95,34 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _convert(name: str, text: str) -> Any:
-    fields = {f.name: f for f in dataclasses.fields(SynthConfig)}
-    if name not in fields:
-        raise ValueError(f"unknown SynthConfig field {name!r}; known: {', '.join(fields)}")
-    default = fields[name].default
-    try:
-        if isinstance(default, bool):
-            if text.lower() not in ("true", "false", "1", "0"):
-                raise ValueError("expected true or false")
-            return text.lower() in ("true", "1")
-        if isinstance(default, int):
-            return int(text)
-        if isinstance(default, float):
-            return float(text)
-    except ValueError as err:
-        raise ValueError(f"SynthConfig.{name}: cannot convert {text!r} ({err})") from err
-    return text
-
-
 def synth_config(items: list[str], frames: int | None) -> SynthConfig:
     """The ``SynthConfig`` of the generated sequence: one sequence of ``frames`` scans (default
     ``DEFAULT_FRAMES``) and the ``FIELD=VALUE`` overrides; ``ValueError`` for a bad one."""
-    values: dict[str, Any] = {"num_sequences": 1, "num_frames": frames or DEFAULT_FRAMES}
-    for item in items:
-        name, sep, text = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
-        values[name.strip()] = _convert(name.strip(), text.strip())
+    values = {"num_sequences": 1, "num_frames": frames or DEFAULT_FRAMES, **parse_overrides(items)}
     cfg = SynthConfig(**values)
     cfg.validate()
     return cfg

@@ -14,13 +14,11 @@ folders that already exist are an error (exit 2) reported before anything is wri
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
-from typing import Any
 
 from bevmtl.cli.common import cli_errors
-from bevmtl.data.synth import SynthConfig, SynthSequenceInfo, generate_dataset
+from bevmtl.data.synth import SynthConfig, SynthSequenceInfo, generate_dataset, parse_overrides
 from bevmtl.errors import BEVMTLError
 
 __all__ = ["build_parser", "main"]
@@ -61,36 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _convert(name: str, text: str) -> Any:
-    fields = {f.name: f for f in dataclasses.fields(SynthConfig)}
-    if name not in fields:
-        raise ValueError(f"unknown SynthConfig field {name!r}; known: {', '.join(fields)}")
-    default = fields[name].default
-    if isinstance(default, bool):  # before int: bool is an int subclass
-        low = text.strip().lower()
-        if low in ("1", "true", "yes", "on"):
-            return True
-        if low in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"SynthConfig.{name}: expected true or false, got {text!r}")
-    try:
-        if isinstance(default, int):
-            return int(text)
-        if isinstance(default, float):
-            return float(text)
-    except ValueError as err:
-        raise ValueError(f"SynthConfig.{name}: cannot convert {text!r} ({err})") from err
-    return text
-
-
 def config_from_args(args: argparse.Namespace) -> SynthConfig:
     """``SynthConfig`` from parsed arguments; raises ``ValueError`` for a bad field or value."""
-    values: dict[str, Any] = {}
-    for item in args.set:
-        name, sep, text = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
-        values[name.strip()] = _convert(name.strip(), text.strip())
+    values = parse_overrides(args.set)
     for flag, name in _SHORTCUTS.items():
         value = getattr(args, flag)
         if value is not None:

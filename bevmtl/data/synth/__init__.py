@@ -63,7 +63,12 @@ platform and numpy version.
 """
 
 from bevmtl.data.boxes import BOX_CLASSES, Boxes, read_boxes, write_boxes
-from bevmtl.data.synth.config import MAX_QUIET_SHARE, SynthConfig, SynthSequenceInfo
+from bevmtl.data.synth.config import (
+    MAX_QUIET_SHARE,
+    SynthConfig,
+    SynthSequenceInfo,
+    parse_overrides,
+)
 from bevmtl.data.synth.sensor import beam_elevations
 from bevmtl.data.synth.writer import (
     KITTI_P_SEQ00,
@@ -82,6 +87,7 @@ __all__ = [
     "beam_elevations",
     "generate_dataset",
     "generate_sequence",
+    "parse_overrides",
     "read_boxes",
     "sequence_seed",
     "write_boxes",

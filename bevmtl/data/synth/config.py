@@ -279,6 +279,41 @@ class SynthConfig:
         return min(self.quiet_length, max(cap, 0) // self.quiet_stretches)
 
 
+def _field_value(name: str, text: str) -> Any:
+    """``text`` as the type of ``SynthConfig.name``'s default (bool, int, float, else str)."""
+    fields = {f.name: f for f in dataclasses.fields(SynthConfig)}
+    if name not in fields:
+        raise ValueError(f"unknown SynthConfig field {name!r}; known: {', '.join(fields)}")
+    default = fields[name].default
+    if isinstance(default, bool):  # before int: bool is an int subclass
+        low = text.strip().lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise ValueError(f"SynthConfig.{name}: expected true or false, got {text!r}")
+    try:
+        if isinstance(default, int):
+            return int(text)
+        if isinstance(default, float):
+            return float(text)
+    except ValueError as err:
+        raise ValueError(f"SynthConfig.{name}: cannot convert {text!r} ({err})") from err
+    return text
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["FIELD=VALUE", ...]`` (the command lines' ``--set``) as ``SynthConfig`` keyword
+    arguments, each converted to its field's type; ``ValueError`` naming a bad item."""
+    values: dict[str, Any] = {}
+    for item in items:
+        name, sep, text = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
+        values[name.strip()] = _field_value(name.strip(), text.strip())
+    return values
+
+
 @dataclass
 class SynthSequenceInfo:
     """What ``generate_sequence`` wrote.
