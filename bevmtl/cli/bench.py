@@ -62,7 +62,6 @@ import statistics  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
-from collections.abc import Callable  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -72,6 +71,7 @@ from bevmtl.data.bev import BEVEncoder  # noqa: E402
 from bevmtl.data.labels import MotionLabelMap  # noqa: E402
 from bevmtl.data.motion import compensate_window  # noqa: E402
 from bevmtl.data.semantickitti import SemanticKITTISequence, load_window  # noqa: E402
+from bevmtl.timing import time_call  # noqa: E402
 
 
 def _pin_one_core() -> str:
@@ -80,19 +80,6 @@ def _pin_one_core() -> str:
         os.sched_setaffinity(0, {cpu})
         return f"pinned to CPU {cpu}"
     return "not pinned (no sched_setaffinity on this platform)"
-
-
-def _time(fn: Callable[[], object], repeat: int, warmup: int = 2) -> tuple[float, float]:
-    """Median and 90th percentile wall time of ``fn`` in milliseconds."""
-    for _ in range(warmup):
-        fn()
-    samples = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        samples.append((time.perf_counter() - t0) * 1e3)
-    samples.sort()
-    return statistics.median(samples), samples[min(len(samples) - 1, int(0.9 * len(samples)))]
 
 
 def _row(name: str, stats: tuple[float, float], note: str = "") -> None:
@@ -106,12 +93,12 @@ def bench_preprocessing(seq: SemanticKITTISequence, t: int, num_frames: int, rep
     sizes = [len(f.points) for f in window.frames]
     labelled = window.frames[0].semantic is not None
     print(f"window: {seq.path} t={t} T={num_frames} points={sizes} labels={labelled}")
-    _row("read files (T scans + labels)", _time(lambda: load_window(seq, t, num_frames), repeat))
-    _row(
-        "compensate_window (explicit, T-1 scans)", _time(lambda: compensate_window(window), repeat)
-    )
+    read = time_call(lambda: load_window(seq, t, num_frames), repeat)
+    _row("read files (T scans + labels)", read)
+    explicit = time_call(lambda: compensate_window(window), repeat)
+    _row("compensate_window (explicit, T-1 scans)", explicit)
     frame = window.frames[0]
-    _row("rasterise one scan (3 channels)", _time(lambda: enc.encode(frame.points), repeat))
+    _row("rasterise one scan (3 channels)", time_call(lambda: enc.encode(frame.points), repeat))
     if labelled:
         assert frame.semantic is not None
         cells = enc.encode(frame.points).cells
@@ -121,8 +108,8 @@ def bench_preprocessing(seq: SemanticKITTISequence, t: int, num_frames: int, rep
         def labels() -> None:
             enc.encode_labels(cells, label_map.motion(sem))
 
-        _row("labels of frame t (map + cells)", _time(labels, repeat))
-    total = _time(lambda: enc.encode_window(window), repeat)
+        _row("labels of frame t (map + cells)", time_call(labels, repeat))
+    total = time_call(lambda: enc.encode_window(window), repeat)
     _row("WINDOW: compensate + rasterise + labels", total, "<- target <= 10 ms")
     # A data loader keeps its outputs (batches, prefetch): each window then lands in memory
     # the process has not touched before, and the first writes page-fault.
@@ -133,11 +120,11 @@ def bench_preprocessing(seq: SemanticKITTISequence, t: int, num_frames: int, rep
         if len(kept) > 32:
             kept.pop(0)
 
-    _row("WINDOW, outputs kept alive (fresh memory)", _time(keep, repeat))
+    _row("WINDOW, outputs kept alive (fresh memory)", time_call(keep, repeat))
     out = np.zeros((num_frames, enc.num_channels, *enc.grid.shape), dtype=np.float32)
     _row(
         "WINDOW into a reused buffer (out=)",
-        _time(lambda: enc.encode_window(window, out=out), repeat),
+        time_call(lambda: enc.encode_window(window, out=out), repeat),
     )
 
 

@@ -22,7 +22,7 @@ import os
 import statistics
 import tempfile
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from bevmtl.errors import BEVMTLError
+from bevmtl.timing import time_call
 
 if TYPE_CHECKING:
     from bevmtl.models.multitask import MultiTaskModel
@@ -45,7 +46,6 @@ __all__ = [
     "format_variants",
     "layer_profile",
     "sgemm_gmacs",
-    "time_call",
     "variant_timings",
 ]
 
@@ -89,20 +89,6 @@ class LayerRow:
     ms: float
     macs: int
     gmacs: float
-
-
-def time_call(fn: Callable[[], object], repeat: int, warmup: int = 2) -> tuple[float, float]:
-    """Median and 90th-percentile wall time of ``fn()`` in milliseconds."""
-    for _ in range(warmup):
-        fn()
-    samples = []
-    for _ in range(max(repeat, 1)):
-        t0 = time.perf_counter()
-        fn()
-        samples.append((time.perf_counter() - t0) * 1e3)
-    samples.sort()
-    p90 = samples[min(len(samples) - 1, round(0.9 * (len(samples) - 1)))]
-    return statistics.median(samples), p90
 
 
 def sgemm_gmacs(n: int = 1024, repeat: int = 5, threads: int = 1) -> float:
