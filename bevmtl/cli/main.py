@@ -90,7 +90,6 @@ def _real_composite(ckpt: str, out: Path, root: Path) -> str:
     """Evaluate ``ckpt`` on the real-scan composite at ``root`` (predictions under
     ``out/real_composite``) and return the score table: moving point IoU and false positives
     per scan inside the checkpoint's grid."""
-    from bevmtl.checkpoint import grid_from_config, read_checkpoint, stored_config
     from bevmtl.cli.composite import score_table
     from bevmtl.cli.eval import evaluate
 
@@ -105,9 +104,9 @@ def _real_composite(ckpt: str, out: Path, root: Path) -> str:
             "split=val",
         ],
     )
-    evaluate(cfg)
-    grid = grid_from_config(stored_config(read_checkpoint(ckpt), ckpt), ckpt)
-    return score_table(str(root), str(folder / "predictions"), grid)
+    holder: dict[str, Any] = {}
+    evaluate(cfg, keep=holder)  # its data module carries the checkpoint's grid
+    return score_table(str(root), str(folder / "predictions"), holder["datamodule"].grid)
 
 
 def run(
