@@ -50,6 +50,7 @@ import numpy.typing as npt
 
 from bevmtl.data.labels import SEMANTIC
 from bevmtl.data.semantickitti import SemanticKITTISequence
+from bevmtl.data.synth.sensor import beam_elevations
 from bevmtl.errors import BEVMTLError
 
 __all__ = [
@@ -215,19 +216,14 @@ def hdl64e_elevations(
 ) -> F64:
     """Nominal HDL-64E beam elevations, ``(B,) float64`` degrees, descending (ring 0 on top).
 
-    An upper block of ``B // 2`` beams and a lower block whose spacing is 1.555 times the upper
+    The synthetic sensor's layout (``bevmtl.data.synth.beam_elevations``, ``"hdl64e"``): an
+    upper block of ``B // 2`` beams and a lower block whose spacing is 1.555 times the upper
     one, with a gap of 1.5 upper spacings between the blocks: for 64 beams over +2.0..-24.9 deg,
-    1/3 deg, a 0.5 deg gap at -8.33 / -8.83 deg, then 0.518 deg (the synthetic sensor's layout).
+    1/3 deg, a 0.5 deg gap at -8.33 / -8.83 deg, then 0.518 deg.
     """
     if num_beams < 2:
         raise ValueError(f"num_beams must be >= 2, got {num_beams}")
-    n_up = num_beams // 2
-    n_low = num_beams - n_up
-    step = (fov_up_deg - fov_down_deg) / ((n_up - 1) + 1.5 + (n_low - 1) * 1.555)
-    upper = fov_up_deg - step * np.arange(n_up)
-    lower = upper[-1] - 1.5 * step - 1.555 * step * np.arange(n_low)
-    lower[-1] = fov_down_deg
-    return np.concatenate([upper, lower])
+    return np.degrees(beam_elevations(num_beams, fov_up_deg, fov_down_deg, layout="hdl64e"))
 
 
 def estimate_rings(points: npt.ArrayLike, elevations_deg: npt.ArrayLike | None = None) -> I64:
