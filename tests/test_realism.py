@@ -177,6 +177,23 @@ def test_scan_statistics_with_labels() -> None:
     assert means is not None and means[10] == pytest.approx(pts[7, 3])
 
 
+def test_near_range_counts_horizontal_range_within_10_m() -> None:
+    # horizontal ranges 3.9, 4.1, 4.1, 9.99 m (counted) and 10.0, 30 m (not), at heights that
+    # would change a 3-D range
+    xy = np.array([[3.9, 0], [0, 4.1], [-4.1, 0], [0, -9.99], [10.0, 0], [30, 0]])
+    z = np.array([-1.73, -1.73, 0.5, -1.0, -1.73, 0.0])
+    pts = np.column_stack([xy, z, np.full(6, 0.3)]).astype(np.float32)
+    s = scan_statistics(pts)
+    h = s.near_range
+    assert h.n == 4
+    assert h.counts[15] == 1 and h.counts[16] == 2 and h.counts[39] == 1  # 0.25 m bins
+    assert pool([s, s], "two").near_range.n == 8
+    assert s.to_dict()["near_range_m"]["counts"][16] == 2
+    row = next(r for r in compare(s, s) if r.statistic.startswith("near field"))
+    assert row.score == pytest.approx(1.0) and row.passed
+    assert row.synthetic == "4/scan, edge 4.00 m"  # 0.5 % of the points lie below 4.0 m
+
+
 def test_scan_statistics_bad_input_names_the_scan() -> None:
     pts, labels = _labelled_scan()
     with pytest.raises(RealismError, match=r"scan7\.bin: 9 labels for 10 points"):

@@ -706,7 +706,8 @@ def test_ego_car_hides_the_rays_that_meet_its_body() -> None:
         & (np.abs(py) <= cfg.ego_car_width / 2)
         & (pz >= 0.25 - h) & (pz <= cfg.ego_car_height - h)
     )  # fmt: skip
-    roof = (px >= -0.6) & (px <= 0.5) & (np.abs(py) <= 0.65) & (pz <= cfg.ego_roof_height - h)
+    u = (px - cfg.ego_roof_centre_x) / cfg.ego_roof_half_length
+    roof = (u**2 + (py / cfg.ego_roof_half_width) ** 2 <= 1.0) & (pz <= cfg.ego_roof_height - h)
     inside = (body | (roof & (pz >= 0.25 - h))).any(axis=1)
     assert not (inside & ~mask).any()
     assert (mask == inside).mean() > 0.99  # 1 cm steps miss only rays grazing an edge
@@ -714,10 +715,11 @@ def test_ego_car_hides_the_rays_that_meet_its_body() -> None:
     assert rows[:32].max() == 0.0 and rows[-1] == 1.0 and 0.05 < rows[48] < 0.4
     assert not sensor.ego_car_mask(grid, dataclasses.replace(cfg, ego_car=False)).any()
     # rendered: no point from a hidden ray, none inside the body, fewer points within 5 m
-    scene = render._build_scene(cfg, 4)
+    scene = render._build_scene(cfg, 4)  # with its own drawn (jittered) shape
     scan = scene.render(0, np.random.default_rng(0))
     row, col, _ = _grid_index(scan.points, cfg)
-    assert not mask[row * cfg.num_azimuth + col].any()
+    assert not sensor.ego_car_mask(grid, cfg, scene.ego_shape)[row * cfg.num_azimuth + col].any()
+    front = scene.ego_shape.front
     p = scan.points.astype(np.float64)
     in_body = (
         (p[:, 0] >= front - cfg.ego_car_length) & (p[:, 0] <= front)
@@ -728,6 +730,63 @@ def test_ego_car_hides_the_rays_that_meet_its_body() -> None:
     near_off = np.linalg.norm(off.render(0, np.random.default_rng(0)).points[:, :3], axis=1) < 5
     near_on = np.linalg.norm(scan.points[:, :3], axis=1) < 5
     assert near_on.sum() < 0.6 * near_off.sum()
+
+
+def test_ego_roof_blind_zone_is_round_as_kitti_s() -> None:
+    """Nominal roof: the ground shadow's edge is ``half-axis x h / (h - roof)`` in each
+    direction (sides 0.65 x 1.73 / 0.28 = 4.02 m, ahead 0.75 x 6.18 = 4.63 m), not a box."""
+    cfg = SynthConfig(num_azimuth=720, ego_car=True)
+    grid = sensor._RayGrid(cfg)
+    mask = sensor.ego_car_mask(grid, cfg)
+    h = cfg.sensor_height
+    t = np.where(grid.dz < 0, -h / np.where(grid.dz < 0, grid.dz, -1), np.inf)
+    flat = np.hypot(grid.dx * t, grid.dy * t)
+    az = np.arctan2(grid.dy, grid.dx)
+    scale = h / (h - cfg.ego_roof_height)
+    for angle, edge in ((math.pi / 2, 0.65 * scale), (-math.pi / 2, 0.65 * scale)):
+        ray = (np.abs(az - angle) < 0.01) & np.isfinite(t)
+        seen = flat[ray & ~mask]
+        assert edge - 0.2 < seen.min() < edge + 0.2  # (the lowest beam alone reaches 3.72 m)
+    diagonal = (np.abs(az - math.pi / 4) < 0.01) & np.isfinite(t)
+    u, v = 0.75, 0.65  # nominal half-axes ahead (from the sensor) and to the side
+    c = 1 / math.sqrt(1 / u**2 + 1 / v**2)  # ellipse radius at 45 deg (centre offset aside)
+    assert flat[diagonal & ~mask].min() < 0.95 * math.hypot(u, v) * scale  # a box: 6.2 m
+    assert flat[diagonal & ~mask].min() > 0.8 * c * math.sqrt(2) * scale
+
+
+def test_ego_shape_draw_jitters_and_adds_fixtures_that_hide_rays() -> None:
+    cfg = SynthConfig(num_azimuth=512, roof_fixtures=3, ego_shape_jitter=0.1)
+    grid = sensor._RayGrid(cfg)
+    nominal = sensor.EgoShape.nominal(cfg)
+    shapes = [sensor.EgoShape.draw(cfg, np.random.default_rng(s)) for s in range(40)]
+    assert sensor.EgoShape.draw(cfg, np.random.default_rng(3)) == shapes[3]  # reproducible
+    counts = {len(s.fixtures) for s in shapes}
+    assert counts == {0, 1, 2, 3}
+    for s in shapes:
+        assert abs(s.roof_half_width / nominal.roof_half_width - 1) <= 0.1 + 1e-12
+        assert abs(s.front / nominal.front - 1) <= 0.1 + 1e-12
+        for lo, hi in s.fixtures:
+            centre = np.hypot((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2)
+            assert 0.3 - 1e-9 <= centre <= 0.55 + 1e-9
+            assert -0.25 - 1e-9 <= hi[2] <= -0.12 + 1e-9  # top below the sensor
+    s = next(s for s in shapes if s.fixtures)
+    without = sensor.ego_car_mask(grid, cfg, dataclasses.replace(s, fixtures=()))
+    with_fixtures = sensor.ego_car_mask(grid, cfg, s)
+    assert (with_fixtures >= without).all() and with_fixtures.sum() > without.sum()
+    # the extra rays are those that meet a fixture's box (sampled along the ray up to 2 m)
+    extra = with_fixtures & ~without
+    t = np.linspace(0.005, 2.0, 800)[None, :]
+    px, py, pz = (d[extra][:, None] * t for d in (grid.dx, grid.dy, grid.dz))
+    inside = np.zeros(px.shape, dtype=bool)
+    for lo, hi in s.fixtures:
+        inside |= (
+            (px >= lo[0]) & (px <= hi[0]) & (py >= lo[1]) & (py <= hi[1])
+            & (pz >= lo[2]) & (pz <= hi[2])
+        )  # fmt: skip
+    assert inside.any(axis=1).mean() > 0.98
+    # the scene renders with its own drawn shape, the same for every scan of a sequence
+    scene = render._build_scene(dataclasses.replace(cfg, num_frames=2), 11)
+    assert scene.ego_shape == sensor.EgoShape.draw(cfg, np.random.default_rng([11, 7]))
 
 
 @pytest.mark.parametrize(

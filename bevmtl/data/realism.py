@@ -89,6 +89,9 @@ POINTS_GOAL = 0.10
 
 RANGE_EDGES = np.linspace(0.0, 80.0, 81)  # m, 1 m bins
 HEIGHT_EDGES = np.linspace(-3.0, 5.0, 81)  # m, 0.1 m bins
+#: Horizontal range of the near field, where the ego car's own blind zone ends (KITTI: 3.7-4.6 m
+#: ahead and to the sides) and the densest ground rings lie; 0.25 m bins.
+NEAR_EDGES = np.linspace(0.0, 10.0, 41)
 REMISSION_EDGES = np.linspace(0.0, 1.0, 21) - 0.005  # 0.05 bins, half a 0.01 quantum off
 
 _S = SEMANTIC
@@ -303,6 +306,8 @@ class RealismStatistics:
         ring_empty: ``(R,) int64`` empty range-image cells per ring, summed over the scans (each
             scan has ``NUM_AZIMUTH_BINS`` cells per ring).
         range: 3-D range [m] in 0-80 m; ``beyond_range``: points farther than 80 m.
+        near_range: horizontal range [m] of the points within 10 m (``NEAR_EDGES``): the blind
+            zone's edge and the near ground rings.
         height_rule: z [m, LiDAR frame] of the points with ``z > NON_GROUND_Z``.
         height_labels: z [m] of the labelled non-ground points; None without labels.
         remission: remission of every point; ``remission_groups``: per label group (None
@@ -320,6 +325,7 @@ class RealismStatistics:
     beyond_range: int
     height_rule: Histogram
     remission: Histogram
+    near_range: Histogram
     height_labels: Histogram | None = None
     remission_groups: dict[str, Histogram] | None = None
     group_points: dict[str, int] | None = None
@@ -374,6 +380,7 @@ class RealismStatistics:
             "height_rule_m": self.height_rule.to_dict(),
             "height_labels_m": None if self.height_labels is None else self.height_labels.to_dict(),
             "remission": self.remission.to_dict(),
+            "near_range_m": self.near_range.to_dict(),
             "remission_groups": hists(self.remission_groups),
             "group_points": self.group_points,
             "class_points": None
@@ -427,6 +434,7 @@ def scan_statistics(
     xyz, remission = pts[:, :3], pts[:, 3]
     z = xyz[:, 2]
     rng = np.linalg.norm(xyz, axis=1)
+    flat = np.hypot(xyz[:, 0], xyz[:, 1])
     rings = estimate_rings(xyz)
     cols = azimuth_bins(xyz)
     stats: dict[str, Any] = {
@@ -438,6 +446,7 @@ def scan_statistics(
         "beyond_range": int(np.count_nonzero(rng > RANGE_EDGES[-1])),
         "height_rule": Histogram.of(z[z > NON_GROUND_Z], HEIGHT_EDGES, clip=True),
         "remission": Histogram.of(remission, REMISSION_EDGES, clip=True),
+        "near_range": Histogram.of(flat[flat < NEAR_EDGES[-1]], NEAR_EDGES),
     }
     if sem is not None:
         group = np.full(len(sem), _SHARE_GROUPS.index("other"), dtype=np.int64)
@@ -492,6 +501,7 @@ def pool(stats: Iterable[RealismStatistics], name: str) -> RealismStatistics:
             beyond_range=out.beyond_range + s.beyond_range,
             height_rule=out.height_rule + s.height_rule,
             remission=out.remission + s.remission,
+            near_range=out.near_range + s.near_range,
             height_labels=None
             if out.height_labels is None or s.height_labels is None
             else out.height_labels + s.height_labels,
@@ -602,6 +612,17 @@ def _ring_text(s: RealismStatistics) -> str:
     return f"{per[:half].mean():,.0f} / {per[half:].mean():,.0f} per ring (upper / lower)"
 
 
+def _near_text(s: RealismStatistics) -> str:
+    """Points per scan within 10 m and the blind zone's edge (horizontal range below which
+    0.5 % of them lie)."""
+    h = s.near_range
+    if not h.n:
+        return "no points"
+    cum = np.cumsum(h.counts) / h.n
+    edge = float(h.edges[1:][np.searchsorted(cum, 0.005)])
+    return f"{h.n / max(s.num_scans, 1):,.0f}/scan, edge {edge:.2f} m"
+
+
 def _mean_text(h: Histogram | None, unit: str, digits: int = 2) -> str:
     if h is None:
         return "n/a"
@@ -647,6 +668,15 @@ def compare(synthetic: RealismStatistics, real: RealismStatistics) -> list[Row]:
             _mean_text(rea.range, " m", 1) + beyond.format(rea.beyond_range / rea.num_points),
             syn.range.counts,
             rea.range.counts,
+        )
+    )
+    rows.append(
+        _overlap_row(
+            f"near field, horizontal range 0-{NEAR_EDGES[-1]:.0f} m (blind zone, near rings)",
+            _near_text(syn),
+            _near_text(rea),
+            syn.near_range.counts,
+            rea.near_range.counts,
         )
     )
     if syn.height_labels is not None and rea.height_labels is not None:

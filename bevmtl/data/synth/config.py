@@ -89,8 +89,16 @@ class SynthConfig:
         ego_car: rays that meet the ego car's own body return nothing (KITTI: the bottom rings
             are mostly empty). The body is a box ``ego_car_length`` x ``ego_car_width`` from
             0.25 m to ``ego_car_height`` above the road, its front ``ego_car_front`` metres ahead
-            of the sensor, and a roof 1.1 x 1.3 m under the sensor, ``ego_roof_height`` above
-            the road (metres).
+            of the sensor, and an elliptic roof under the sensor, ``ego_roof_height`` above the
+            road, ``ego_roof_half_length`` x ``ego_roof_half_width`` centred ``ego_roof_centre_x``
+            (metres; KITTI's blind zone: about 3.7-4.5 m to the sides, 4.6 m ahead, 5-6 m behind).
+        ego_shape_jitter: per sequence, the roof's half-axes, its centre and the body's front are
+            scaled or moved by up to this share (uniform), so the blind zone's edge differs from
+            car to car.
+        roof_fixtures: at most this many fixtures on the roof per sequence (uniform 0..N; KITTI's
+            cameras and GNSS antenna): boxes 0.05-0.2 m wide, 0.3-0.55 m from the sensor, their
+            tops 0.12-0.25 m below it. Each casts a shadow that moves with the car: where a past
+            scan saw no ground, the current one does, and that must not read as motion.
         verge_width: grass strip (terrain, 72) between the kerb and the sidewalk, metres (0: the
             sidewalk starts at the kerb).
         front_gardens: share of the buildings set back 3-9 m behind a hedge, with grass in front.
@@ -154,6 +162,11 @@ class SynthConfig:
     ego_car_height: float = 1.05
     ego_car_front: float = 1.5
     ego_roof_height: float = 1.45
+    ego_roof_half_length: float = 0.85
+    ego_roof_half_width: float = 0.65
+    ego_roof_centre_x: float = -0.1
+    ego_shape_jitter: float = 0.12
+    roof_fixtures: int = 3
     verge_width: float = 1.2
     front_gardens: float = 0.85
     street_trees: float = 0.7
@@ -178,6 +191,7 @@ class SynthConfig:
             "quiet_stretches": 0,
             "quiet_length": 0,
             "seed": 0,
+            "roof_fixtures": 0,
         }
         for name, low in ints.items():
             value = getattr(self, name)
@@ -219,6 +233,10 @@ class SynthConfig:
             "ego_car_height": (0.0, 10.0),
             "ego_car_front": (0.0, 20.0),
             "ego_roof_height": (0.0, 10.0),
+            "ego_roof_half_length": (0.0, 5.0),
+            "ego_roof_half_width": (0.0, 5.0),
+            "ego_roof_centre_x": (-5.0, 5.0),
+            "ego_shape_jitter": (0.0, 0.5),
             "verge_width": (0.0, 3.0),
             "front_gardens": (0.0, 1.0),
             "street_trees": (0.0, 1.0),

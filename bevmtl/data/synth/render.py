@@ -49,7 +49,7 @@ from bevmtl.data.synth.scene import (
     _sample_terrain,
     _settle,
 )
-from bevmtl.data.synth.sensor import _RayGrid, ego_car_mask
+from bevmtl.data.synth.sensor import EgoShape, _RayGrid, ego_car_mask
 
 _FOLIAGE_NOISE = 0.04  # m; extra range noise on tree crowns and bushes (leaves)
 
@@ -112,7 +112,10 @@ class _Scene:
         spread = cfg.ring_dropout_spread
         self._ring_drop = np.exp(spread * srng.standard_normal(cfg.num_beams) - spread**2 / 2)
         self._ring_drop32 = self._ring_drop.astype(np.float32)
-        blocked = ego_car_mask(self.grid, cfg)  # rays the ego car's body hides
+        # the ego car's own shape, fixed per sequence like the sensor (a stream of its own, so
+        # that drawing it leaves every other draw as it was)
+        self.ego_shape = EgoShape.draw(cfg, np.random.default_rng([self.seed, 7]))
+        blocked = ego_car_mask(self.grid, cfg, self.ego_shape)  # rays the ego car hides
         self._ego_block = np.flatnonzero(blocked)
         # rays that may meet the ground within max_range: not hidden, descending faster than
         # the terrain's slope rises; primitives nearer than the ground's lowest possible range

@@ -4,6 +4,7 @@ z up; angles in radians)."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -60,9 +61,6 @@ class _RayGrid:
         return self.num_beams * self.num_azimuth
 
 
-#: The ego car's roof around the sensor (``SynthConfig.ego_car``): from 0.6 m behind to 0.5 m
-#: ahead of the sensor and 0.65 m to each side, metres.
-_ROOF_X, _ROOF_HALF_Y = (-0.6, 0.5), 0.65
 _BODY_BOTTOM = 0.25  # m above the road
 
 
@@ -81,28 +79,86 @@ def _slab_hit(
     return t_near <= t_far
 
 
-def ego_car_mask(grid: _RayGrid, cfg: SynthConfig) -> npt.NDArray[np.bool_]:
-    """``(R,) bool``: rays of ``grid`` that meet the ego car's body or roof (``SynthConfig.
-    ego_car*``), which return nothing. LiDAR frame (x forward, y left, z up), metres: the road
-    is at ``z = -sensor_height``; the body spans ``x`` from ``ego_car_front - ego_car_length``
-    to ``ego_car_front``; all False without ``ego_car``."""
+def _disc_hit(
+    dx: F64, dy: F64, dz: F64, z: float, centre_x: float, half_x: float, half_y: float
+) -> npt.NDArray[np.bool_]:
+    """Whether descending rays from the origin along ``(dx, dy, dz) (R,)`` cross the plane
+    ``z < 0`` (LiDAR frame, metres) inside the ellipse centred ``(centre_x, 0)`` with half-axes
+    ``half_x, half_y``. With the origin above the ellipse, a ray's horizontal distance only
+    grows as it descends, so a ray that misses the top misses the solid below it too."""
+    down = dz < -1e-12
+    t = np.where(down, z / np.where(down, dz, -1.0), 0.0)
+    u = (t * dx - centre_x) / half_x
+    v = t * dy / half_y
+    return down & (u * u + v * v <= 1.0)
+
+
+@dataclass(frozen=True)
+class EgoShape:
+    """The ego car's body, roof and roof fixtures for one sequence (LiDAR frame, metres; the
+    road at ``z = -sensor_height``). ``fixtures`` are boxes ``(lo_xyz, hi_xyz)``."""
+
+    front: float
+    roof_centre_x: float
+    roof_half_length: float
+    roof_half_width: float
+    fixtures: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = ()
+
+    @staticmethod
+    def nominal(cfg: SynthConfig) -> EgoShape:
+        """The configured shape without jitter or fixtures."""
+        return EgoShape(
+            cfg.ego_car_front, cfg.ego_roof_centre_x, cfg.ego_roof_half_length,
+            cfg.ego_roof_half_width,
+        )  # fmt: skip
+
+    @staticmethod
+    def draw(cfg: SynthConfig, rng: np.random.Generator) -> EgoShape:
+        """One car's shape: the nominal one jittered by ``ego_shape_jitter`` plus
+        ``0..roof_fixtures`` fixtures (see ``SynthConfig``)."""
+        j = cfg.ego_shape_jitter
+        scale = 1.0 + rng.uniform(-j, j, size=4)
+        roof_z = cfg.ego_roof_height - cfg.sensor_height
+        fixtures = []
+        for _ in range(int(rng.integers(0, cfg.roof_fixtures + 1))):
+            dist, az = rng.uniform(0.3, 0.55), rng.uniform(-math.pi, math.pi)
+            half = rng.uniform(0.025, 0.1, size=2)
+            top = -rng.uniform(0.12, 0.25)
+            cx, cy = dist * math.cos(az), dist * math.sin(az)
+            lo = (cx - half[0], cy - half[1], min(roof_z, top) - 0.05)
+            fixtures.append((lo, (cx + half[0], cy + half[1], top)))
+        return EgoShape(
+            front=cfg.ego_car_front * scale[0],
+            roof_centre_x=cfg.ego_roof_centre_x + (scale[1] - 1.0) * cfg.ego_roof_half_length,
+            roof_half_length=cfg.ego_roof_half_length * scale[2],
+            roof_half_width=cfg.ego_roof_half_width * scale[3],
+            fixtures=tuple(fixtures),
+        )
+
+
+def ego_car_mask(
+    grid: _RayGrid, cfg: SynthConfig, shape: EgoShape | None = None
+) -> npt.NDArray[np.bool_]:
+    """``(R,) bool``: rays of ``grid`` that meet the ego car's body, roof or roof fixtures
+    (``shape``, default ``EgoShape.nominal(cfg)``), which return nothing. LiDAR frame (x
+    forward, y left, z up), metres: the road is at ``z = -sensor_height``; the body spans ``x``
+    from ``front - ego_car_length`` to ``front``; all False without ``ego_car``."""
     if not cfg.ego_car:
         return np.zeros(grid.num_rays, dtype=bool)
+    shape = EgoShape.nominal(cfg) if shape is None else shape
     h = cfg.sensor_height
     half_w = cfg.ego_car_width / 2
-    front = cfg.ego_car_front
-    body = _slab_hit(
+    hit = _slab_hit(
         grid.dx,
         grid.dy,
         grid.dz,
-        (front - cfg.ego_car_length, -half_w, _BODY_BOTTOM - h),
-        (front, half_w, cfg.ego_car_height - h),
+        (shape.front - cfg.ego_car_length, -half_w, _BODY_BOTTOM - h),
+        (shape.front, half_w, cfg.ego_car_height - h),
     )
-    roof = _slab_hit(
-        grid.dx,
-        grid.dy,
-        grid.dz,
-        (_ROOF_X[0], -_ROOF_HALF_Y, _BODY_BOTTOM - h),
-        (_ROOF_X[1], _ROOF_HALF_Y, cfg.ego_roof_height - h),
-    )
-    return body | roof
+    hit |= _disc_hit(
+        grid.dx, grid.dy, grid.dz, cfg.ego_roof_height - h,
+        shape.roof_centre_x, shape.roof_half_length, shape.roof_half_width,
+    )  # fmt: skip
+    for lo, hi in shape.fixtures:
+        hit |= _slab_hit(grid.dx, grid.dy, grid.dz, lo, hi)
+    return hit
