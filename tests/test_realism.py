@@ -345,9 +345,10 @@ def test_cli_generates_synthetic(
     make_sequence: MakeSequence, capsys: pytest.CaptureFixture[str]
 ) -> None:
     real = make_sequence(num_scans=1, num_points=300).path
-    argv = ["--real", str(real), "--frames", "2", "--set", "num_azimuth=300"]
+    argv = ["--real", str(real), "--frames", "2", "--set", "num_azimuth=300", "--sequences", "2"]
     assert cli.main(argv) == 0
-    assert "generated SynthConfig (num_azimuth=300)" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "generated SynthConfig (num_azimuth=300; 2 sequences) (4 scans)" in out
 
 
 @pytest.mark.parametrize(
@@ -356,6 +357,7 @@ def test_cli_generates_synthetic(
         (["--set", "no_such_field=1"], "unknown SynthConfig field"),
         (["--set", "num_azimuth"], "FIELD=VALUE"),
         (["--frames", "0"], "--frames must be >= 1"),
+        (["--sequences", "0"], "--sequences must be >= 1"),
     ],
 )
 def test_cli_bad_arguments(

@@ -832,6 +832,23 @@ def test_street_greenery_and_verge() -> None:
     assert lay.ground_class(x, np.array([lay.main.center + u + 1.5]))[0] == scene._SIDEWALK
 
 
+def test_ego_waits_at_a_red_light_then_pulls_away() -> None:
+    cfg = SynthConfig(num_frames=30, num_azimuth=64, ego_stop_share=1.0)
+    waiting = render._build_scene(cfg, 3)
+    step = np.hypot(np.diff(waiting.ego.x), np.diff(waiting.ego.y))
+    wait = int(np.argmax(step > 0))
+    assert 0.3 * 30 - 1 <= wait <= 30 and np.all(step[:wait] == 0.0)
+    if wait < 29:  # pulls away no faster than the 1.5 m/s^2 the ego accelerates at
+        assert 0 < step[wait] <= 1.5 * 0.1**2 + 1e-9
+        assert np.all(np.diff(step[wait:]) <= 1.5 * 0.1**2 + 1e-9)
+    driving = render._build_scene(dataclasses.replace(cfg, ego_stop_share=0.0), 3)
+    assert np.all(np.hypot(np.diff(driving.ego.x), np.diff(driving.ego.y)) > 0.2)
+    # the same street and kerb (the world along the path is built for the path driven)
+    assert driving.layout.main == waiting.layout.main
+    assert driving.layout.kerb == waiting.layout.kerb
+    assert driving.layout.cross.lane_w == waiting.layout.cross.lane_w
+
+
 def test_realism_defaults_deterministic() -> None:
     cfg = SynthConfig(num_azimuth=256, num_frames=2)
     a, b = _scan_of(cfg, 3), _scan_of(cfg, 3)

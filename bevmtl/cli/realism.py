@@ -6,10 +6,11 @@ Example::
     bevmtl-bench realism --real data/kitti/sequences/00 --synthetic data/synth/sequences/00
     bevmtl-bench realism --set num_azimuth=2170 --set dropout=0.01 --json realism.json
 
-Without ``--synthetic`` one short sequence (``--frames``, default 6 scans) is generated with the
-default ``SynthConfig`` (changed by ``--set FIELD=VALUE``) in a temporary folder. Without
-``--real`` the shared real folders beside the repository are used
-(``../shared/data/kitti-odometry-seq00/sequences/00`` and
+Without ``--synthetic`` short sequences (``--sequences``, default 3, of ``--frames``, default 6
+scans; each sequence is another street and another car, so one sequence alone is a noisy
+sample) are generated with the default ``SynthConfig`` (changed by ``--set FIELD=VALUE``) in a
+temporary folder and pooled. Without ``--real`` the shared real folders beside the repository
+are used (``../shared/data/kitti-odometry-seq00/sequences/00`` and
 ``../shared/data/semantickitti-seq08-pair/sequences/08``). One markdown table per real folder
 is printed: statistic, synthetic value, real value, score (histogram overlap, or the relative
 difference of points per scan), goal, PASS/FAIL (see ``bevmtl.data.realism``). ``--json FILE``
@@ -27,16 +28,24 @@ from pathlib import Path
 from typing import Any
 
 from bevmtl.cli.common import cli_errors
-from bevmtl.data.realism import RealismStatistics, compare, dataset_statistics, format_table
+from bevmtl.data.realism import (
+    RealismStatistics,
+    compare,
+    dataset_statistics,
+    format_table,
+    pool,
+)
 from bevmtl.data.synth import SynthConfig, generate_dataset, parse_overrides
 from bevmtl.errors import BEVMTLError
 from bevmtl.fileio import atomic_write_text
 
-__all__ = ["DEFAULT_FRAMES", "build_parser", "default_real_dirs", "main"]
+__all__ = ["DEFAULT_FRAMES", "DEFAULT_SEQUENCES", "build_parser", "default_real_dirs", "main"]
 
 PROG = "bevmtl-bench realism"
-#: Scans of the generated synthetic sequence when ``--frames`` is not given.
+#: Scans of each generated synthetic sequence when ``--frames`` is not given.
 DEFAULT_FRAMES = 6
+#: Generated synthetic sequences when ``--sequences`` is not given.
+DEFAULT_SEQUENCES = 3
 #: The shared real sequences, relative to the folder holding the repository.
 _SHARED_REAL = (
     Path("shared/data/kitti-odometry-seq00/sequences/00"),
@@ -91,14 +100,27 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"scans used per folder (the first N; default all) and scans generated (default "
         f"{DEFAULT_FRAMES})",
     )
+    p.add_argument(
+        "--sequences",
+        type=int,
+        default=DEFAULT_SEQUENCES,
+        help=f"synthetic sequences generated and pooled (default {DEFAULT_SEQUENCES})",
+    )
     p.add_argument("--json", metavar="FILE", help="write every statistic and score to FILE")
     return p
 
 
-def synth_config(items: list[str], frames: int | None) -> SynthConfig:
-    """The ``SynthConfig`` of the generated sequence: one sequence of ``frames`` scans (default
-    ``DEFAULT_FRAMES``) and the ``FIELD=VALUE`` overrides; ``ValueError`` for a bad one."""
-    values = {"num_sequences": 1, "num_frames": frames or DEFAULT_FRAMES, **parse_overrides(items)}
+def synth_config(
+    items: list[str], frames: int | None, sequences: int = DEFAULT_SEQUENCES
+) -> SynthConfig:
+    """The ``SynthConfig`` of the generated data: ``sequences`` sequences of ``frames`` scans
+    (default ``DEFAULT_FRAMES``) and the ``FIELD=VALUE`` overrides; ``ValueError`` for a bad
+    one."""
+    values = {
+        "num_sequences": sequences,
+        "num_frames": frames or DEFAULT_FRAMES,
+        **parse_overrides(items),
+    }
     cfg = SynthConfig(**values)
     cfg.validate()
     return cfg
@@ -110,9 +132,14 @@ def _synthetic_statistics(args: argparse.Namespace, cfg: SynthConfig | None) -> 
     assert cfg is not None
     with tempfile.TemporaryDirectory(prefix="bevmtl-realism-") as tmp:
         generate_dataset(tmp, cfg)
-        stats = dataset_statistics(Path(tmp) / "sequences" / "00")
+        stats = pool(
+            [dataset_statistics(p) for p in sorted((Path(tmp) / "sequences").iterdir())],
+            "generated",
+        )
     changed = ", ".join(args.set) or "defaults"
-    return dataclasses.replace(stats, name=f"generated SynthConfig ({changed})")
+    return dataclasses.replace(
+        stats, name=f"generated SynthConfig ({changed}; {cfg.num_sequences} sequences)"
+    )
 
 
 @cli_errors(PROG)
@@ -122,12 +149,14 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.frames is not None and args.frames < 1:
         parser.error(f"--frames must be >= 1, got {args.frames}")
+    if args.sequences < 1:
+        parser.error(f"--sequences must be >= 1, got {args.sequences}")
     if args.synthetic is not None and args.set:
         parser.error("--set changes the generated sequence; it cannot be used with --synthetic")
     cfg = None
     if args.synthetic is None:
         try:
-            cfg = synth_config(args.set, args.frames)
+            cfg = synth_config(args.set, args.frames, args.sequences)
         except ValueError as err:
             parser.error(str(err))
     real_dirs = [Path(p) for p in args.real] or default_real_dirs()

@@ -90,10 +90,18 @@ def _ego_path(
     arc = radius * math.pi / 2
     a_plan, a_brake, a_acc = 1.8, 3.0, 1.5
     wobble = float(rng.uniform(0, 2 * math.pi))
+    # a red light: the ego stands for the first ``wait`` scans, then pulls away (both numbers
+    # are drawn whatever the share, so that changing it leaves every other draw as it was)
+    stops, share = rng.random() < cfg.ego_stop_share, float(rng.uniform(0.3, 1.0))
+    wait = round(n * share) if stops else 0
     s = np.zeros(n)
     pos, v = 0.0, min(v1, math.sqrt(v_turn**2 + 2 * a_plan * s_turn))
+    if wait:
+        v = 0.0
     for i in range(n):
         s[i] = pos
+        if i < wait:
+            continue
         if pos < s_turn:
             cruise = v1 * (1.0 + 0.08 * math.sin(2 * math.pi * i * dt / 7.0 + wobble))
             target = min(cruise, math.sqrt(v_turn**2 + 2 * a_plan * (s_turn - pos)))

@@ -42,6 +42,10 @@ class SynthConfig:
     Scene:
         num_sequences, num_frames: sequences written by ``generate_dataset`` and scans in each.
         ego_speed: mean cruise speed of the ego car, m/s (it slows down for the turn).
+        ego_stop_share: share of the sequences in which the ego car waits at a red light for the
+            first 30-100 % of the scans, then pulls away: the world stands still in the sensor's
+            frame, and only what truly moves changes. Off by default: with 0.2 the main job's
+            model marked three times as many static points on real KITTI scans as moving.
         num_parked_cars, num_moving_cars, num_pedestrians, num_cyclists: objects per 100 frames
             (10 s of driving); shorter sequences get the full count, longer ones proportionally
             more. Objects that cannot be placed without collisions are left out.
@@ -126,6 +130,7 @@ class SynthConfig:
     dropout: float = 0.03
     sensor_height: float = 1.73
     ego_speed: float = 9.0
+    ego_stop_share: float = 0.0
     num_parked_cars: int = 6
     num_moving_cars: int = 6
     num_pedestrians: int = 14
@@ -209,6 +214,7 @@ class SynthConfig:
             "dropout": (0.0, 0.999),
             "sensor_height": (0.5, 10.0),
             "ego_speed": (0.0, 40.0),
+            "ego_stop_share": (0.0, 1.0),
             "walking_fraction": (0.0, 1.0),
             "moving_cyclist_fraction": (0.0, 1.0),
             "stop_probability": (0.0, 1.0),
