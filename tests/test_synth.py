@@ -883,3 +883,29 @@ def test_sector_copies_lose_no_hit() -> None:
     raycast._cast(sc.grid, every, full, 0, cfg.max_range, every_copies)
     np.testing.assert_allclose(culled.depth, full.depth, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(culled.owner, full.owner)
+
+
+def test_existing_default_made_with_another_config_is_kept_with_a_warning(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    from bevmtl.data.datamodule import BEVDataModule
+
+    asked = {"num_sequences": 1, "num_frames": 2, "num_azimuth": 128}
+    generate_dataset(tmp_path, SynthConfig(**asked))
+    before = (tmp_path / "sequences" / "00" / "velodyne" / "000000.bin").read_bytes()
+
+    def prepare(synthetic: dict[str, Any]) -> list[str]:
+        caplog.clear()
+        with caplog.at_level("WARNING", logger="bevmtl.data.datamodule"):
+            BEVDataModule(str(tmp_path), synthetic=synthetic).prepare_data()
+        return [r.getMessage() for r in caplog.records]
+
+    assert prepare(asked) == []  # the same config: silent
+    (warning,) = prepare({**asked, "num_frames": 3, "roof_fixtures": 0})
+    assert "num_frames: 2 -> 3" in warning and "roof_fixtures: 3 -> 0" in warning
+    assert "delete the folder" in warning
+    # kept as it was: never regenerated over
+    assert (tmp_path / "sequences" / "00" / "velodyne" / "000000.bin").read_bytes() == before
+    assert len(list((tmp_path / "sequences" / "00" / "velodyne").iterdir())) == 2
+    (tmp_path / "synth_config.json").unlink()  # someone's own data: nothing to compare with
+    assert prepare({**asked, "num_frames": 3}) == []

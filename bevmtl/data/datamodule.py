@@ -401,6 +401,33 @@ def collate_windows(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return batch
 
 
+def _warn_if_other_config(root: Path, wanted: Mapping[str, Any]) -> None:
+    """Warn where ``root/synth_config.json`` exists and records another config than
+    ``wanted`` (a ``SynthConfig.to_dict()``); silent where it is absent (not generated data)."""
+    stamp = root / "synth_config.json"
+    if not stamp.is_file():
+        return
+    try:
+        found = json.loads(stamp.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as err:
+        log.warning("%s: unreadable (%s); cannot tell how %s was generated", stamp, err, root)
+        return
+    if not isinstance(found, dict):
+        found = {}
+    wanted = json.loads(json.dumps(dict(wanted)))  # tuples as lists, as the file has them
+    differ = sorted(k for k in {*found, *wanted} if found.get(k) != wanted.get(k))
+    if differ:
+        shown = ", ".join(f"{k}: {found.get(k, '-')} -> {wanted.get(k, '-')}" for k in differ[:6])
+        more = f" and {len(differ) - 6} more" if len(differ) > 6 else ""
+        log.warning(
+            "%s was generated with another SynthConfig than data.synthetic asks for (%s%s); "
+            "it is used as it is: delete the folder to generate the configured default",
+            root,
+            shown,
+            more,
+        )
+
+
 class BEVDataModule(pl.LightningDataModule):
     """SemanticKITTI-layout data (a real root or the built-in synthetic default) as batches.
 
@@ -537,12 +564,19 @@ class BEVDataModule(pl.LightningDataModule):
         return self.encoder.num_channels
 
     def prepare_data(self) -> None:
-        """Generate the synthetic default when it is asked for and not there yet (rank 0)."""
-        if self.synthetic is None or (self.root / "sequences").is_dir():
+        """Generate the synthetic default when it is asked for and not there yet (rank 0).
+
+        Where the folder exists it is used as it is (it may be someone's own data); if its
+        ``synth_config.json`` records another ``SynthConfig`` than the one asked for (data of an
+        older generator, say), a warning names the fields that differ and how to regenerate."""
+        if self.synthetic is None:
             return
         from bevmtl.data.synth import SynthConfig, generate_dataset
 
         cfg = SynthConfig(**self.synthetic)
+        if (self.root / "sequences").is_dir():
+            _warn_if_other_config(self.root, cfg.to_dict())
+            return
         log.info("generating the synthetic default (%s) in %s", cfg, self.root)
         generate_dataset(self.root, cfg)
 
