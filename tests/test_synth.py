@@ -909,3 +909,23 @@ def test_existing_default_made_with_another_config_is_kept_with_a_warning(
     assert len(list((tmp_path / "sequences" / "00" / "velodyne").iterdir())) == 2
     (tmp_path / "synth_config.json").unlink()  # someone's own data: nothing to compare with
     assert prepare({**asked, "num_frames": 3}) == []
+
+
+def test_streets_without_a_bike_lane_bring_the_kerb_nearer() -> None:
+    cfg = SynthConfig(num_frames=4, num_azimuth=64)
+    with_lane = render._build_scene(cfg, 5)
+    without = render._build_scene(dataclasses.replace(cfg, bike_lane_share=0.0), 5)
+    a, b = with_lane.layout.main, without.layout.main
+    assert 1.2 <= a.bike_w <= 1.6 and b.bike_w == 0.0
+    # the same draws otherwise: lanes, parking and sidewalks as wide as with the bike lane
+    assert (a.lane_w, a.park_w, a.walk_w) == (b.lane_w, b.park_w, b.walk_w)
+    assert b.half_width == pytest.approx(a.half_width - a.bike_w)
+    # a riding cyclist keeps to the traffic lane's edge, clear of the parked cars
+    main_street = [
+        g
+        for g in without.agents
+        if g.cls == "cyclist" and g.moving.any() and np.ptp(g.track[:, 0]) > np.ptp(g.track[:, 1])
+    ]
+    assert main_street
+    for g in main_street:
+        assert np.all(np.abs(g.track[:, 1] - b.center) <= b.lane_w - 0.5 + 1e-9)

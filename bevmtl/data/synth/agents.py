@@ -386,8 +386,9 @@ class _AgentSampler:
         m, st, a = self._spot(0.2, (-10.0, 45.0))
         d = 1 if rng.random() < 0.5 else -1
         size = (1.8, 0.5, float(rng.uniform(1.65, 1.8)))
-        if moving or rng.random() < 0.5:  # riding, or waiting in the bike lane
-            u = -d * (st.lane_w + st.bike_w / 2)
+        if moving or rng.random() < 0.5:  # riding, or waiting in the bike lane (or, on a
+            # street without one, at the traffic lane's edge)
+            u = -d * (st.lane_w + st.bike_w / 2 if st.bike_w > 0 else st.lane_w - 0.6)
             lo, hi = self.cfg.cyclist_speed_min, self.cfg.cyclist_speed_max
             speed = float(rng.uniform(lo, hi)) if moving else 0.0
         else:  # parked on the sidewalk

@@ -109,6 +109,9 @@ class SynthConfig:
         street_trees: probability of a tree at each kerb-side furniture slot (every 7-16 m).
         verge_shrubs: share of the verge stretches between kerb-side trees and poles planted
             with low shrubs (0.6-1.3 m high; needs ``verge_width`` > 0.5 m).
+        bike_lane_share: share of the streets with a bike lane (1.2-1.6 m between the traffic
+            lane and the parking lane); the others put the parked cars and the kerb-side
+            poles, trees and walls that much nearer the ego car (KITTI's residential streets).
         car_clearance: gap (metres) every car keeps from the ego's keep-out box (10 x 2.2 m around
             the sensor) in every frame it exists; other agents keep 0.5 m. Cars parked beside the
             ego's lane or passing it closely are left out.
@@ -178,6 +181,7 @@ class SynthConfig:
     hedge_share: float = 0.9
     verge_shrubs: float = 0.7
     car_clearance: float = 3.5
+    bike_lane_share: float = 1.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -215,6 +219,7 @@ class SynthConfig:
             "sensor_height": (0.5, 10.0),
             "ego_speed": (0.0, 40.0),
             "ego_stop_share": (0.0, 1.0),
+            "bike_lane_share": (0.0, 1.0),
             "walking_fraction": (0.0, 1.0),
             "moving_cyclist_fraction": (0.0, 1.0),
             "stop_probability": (0.0, 1.0),

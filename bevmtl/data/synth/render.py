@@ -505,8 +505,9 @@ def _owner_tables(
 def _build_scene(cfg: SynthConfig, seed: int) -> _Scene:
     """Lay out streets, ego path, static scene and agents of one sequence from ``seed``."""
     rng = np.random.default_rng([seed, 0])
-    main = _sample_street(rng, 0, 0.0)
-    cross = _sample_street(rng, 1, 0.0)
+    lanes = np.random.default_rng([seed, 9]).random(2) < cfg.bike_lane_share  # own stream
+    main = _sample_street(rng, 0, 0.0, bool(lanes[0]))
+    cross = _sample_street(rng, 1, 0.0, bool(lanes[1]))
     ego, junction = _ego_path(rng, cfg, main, cross)
     cross.center = junction
     margin = max(cfg.max_range, cfg.box_range) + 30.0

@@ -238,14 +238,20 @@ def _settle(prims: dict[int, _Prims], lay: _Layout) -> None:
         p.center[:, 2] += lift
 
 
-def _sample_street(rng: np.random.Generator, axis: int, center: float) -> _Street:
+def _sample_street(
+    rng: np.random.Generator, axis: int, center: float, bike_lane: bool = True
+) -> _Street:
+    """A street's cross-section (metres): a lane per direction, a bike lane (without one the
+    kerb is 1.2-1.6 m nearer the traffic), parking, sidewalk."""
+    lane_w, bike_w = float(rng.uniform(3.0, 3.5)), float(rng.uniform(1.2, 1.6))
+    park_w, walk_w = float(rng.uniform(2.0, 2.4)), float(rng.uniform(3.0, 4.5))
     return _Street(
         axis=axis,
         center=center,
-        lane_w=float(rng.uniform(3.0, 3.5)),
-        bike_w=float(rng.uniform(1.2, 1.6)),
-        park_w=float(rng.uniform(2.0, 2.4)),
-        walk_w=float(rng.uniform(3.0, 4.5)),
+        lane_w=lane_w,
+        bike_w=bike_w if bike_lane else 0.0,
+        park_w=park_w,
+        walk_w=walk_w,
     )
 
 
