@@ -1,7 +1,7 @@
 """The main job (``python3 dev.py run``): train and evaluate LiMoSeg on the synthetic default.
 
-1. generates the synthetic default under ``data/synthetic`` if it is absent (20 sequences of
-   24 scans: 00-15 train, 16-19 validation);
+1. generates the synthetic default under ``data/synthetic`` if it is absent (40 sequences of
+   24 scans: 16-19 validation, the other 36 train);
 2. trains LiMoSeg with ``experiment=quickstart`` (``bevmtl-train``; sized for a 2-core CPU);
 3. evaluates the best checkpoint on the validation sequence (``bevmtl-eval``: metrics table,
    official ``.label`` predictions);

@@ -1,14 +1,18 @@
 # The built-in synthetic default: generated on first use (bevmtl.data.synth) in the
-# SemanticKITTI layout, 20 sequences of 24 scans (~1.2 GB): 00-15 train, 16-19 validation.
+# SemanticKITTI layout, 40 sequences of 24 scans (~2.3 GB): 16-19 validation (as they were when
+# the default had 20 sequences), the other 36 train. 40 short sequences are 40 streets and 40 ego
+# cars: more of what differs from street to street than 20 sequences seen twice as often.
 _target_: bevmtl.data.datamodule.BEVDataModule
 root: ${paths.data_dir}/synthetic
 synthetic:
-  num_sequences: 20
+  num_sequences: 40
   num_frames: 24
   quiet_length: 8
   seed: 0
 splits:
-  train: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11", "12", "13", "14", "15"]
+  train: ["00", "01", "02", "03", "04", "05", "06", "07", "08", "09", "10", "11", "12", "13", "14", "15",
+          "20", "21", "22", "23", "24", "25", "26", "27", "28", "29",
+          "30", "31", "32", "33", "34", "35", "36", "37", "38", "39"]
   val: ["16", "17", "18", "19"]
   test: ["16", "17", "18", "19"]
 train_split: train

@@ -6,9 +6,10 @@
 #   48 m x 32 m (480 x 320): 3.1x fewer cells; walkers beyond 25.6 m are not seen. (Until
 #   2026-12 this job ran at 0.2 m with twice the layer widths: the same 1.5 GMAC, but a walker's
 #   0.1-0.2 m per scan is below one cell there and the model found none on real scans.)
-# - the default layer widths (1.49 GMAC at this grid; 4.6 GMAC at 480 x 320) and 8 epochs:
-#   4x the cells of the 0.2 m grid cost 2.4x the time per epoch on a CPU (the 8-channel
-#   full-resolution layers), so the budget is 8 epochs instead of 15;
+# - the default layer widths (1.49 GMAC at this grid; 4.6 GMAC at 480 x 320) and 4 epochs of
+#   the 36 training sequences (864 steps): 4x the cells of the 0.2 m grid cost 2.4x the time per
+#   step on a CPU (the 8-channel full-resolution layers). 4 epochs of 36 streets beat 8 epochs
+#   of 16 (the default before 2026-12-17) on the synthetic validation and on real scans;
 # - no frame filter (min_moving_points=0): in the synthetic quiet stretches all traffic stops
 #   at once, and filtering those windows out hides every car standing in a driving lane from
 #   training, after which the network calls such cars moving;
@@ -27,5 +28,5 @@ data:
   batch_size: 4
   cache: true
 trainer:
-  max_epochs: 8
+  max_epochs: 4
   log_every_n_steps: 10

@@ -112,9 +112,13 @@ class SynthConfig:
         bike_lane_share: share of the streets with a bike lane (1.2-1.6 m between the traffic
             lane and the parking lane); the others put the parked cars and the kerb-side
             poles, trees and walls that much nearer the ego car (KITTI's residential streets).
+            1 by default: with 0.5 the main job's model marked 3,050 static points per real
+            scan as moving (``data/real_composite``) instead of about 400.
         car_clearance: gap (metres) every car keeps from the ego's keep-out box (10 x 2.2 m around
             the sensor) in every frame it exists; other agents keep 0.5 m. Cars parked beside the
-            ego's lane or passing it closely are left out.
+            ego's lane or passing it closely are left out. (With 0.5 instead of 3.5 the main job
+            scored 0.41 instead of 0.67 on the synthetic validation and marked 1,130 static
+            points per real scan as moving instead of about 400.)
         hedge_share: probability that a gap between buildings is closed by a hedge (a row of
             overlapping bushes) instead of a few bushes.
     """
