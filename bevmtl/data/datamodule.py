@@ -401,33 +401,6 @@ def collate_windows(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return batch
 
 
-def _warn_if_other_config(root: Path, wanted: Mapping[str, Any]) -> None:
-    """Warn where ``root/synth_config.json`` exists and records another config than
-    ``wanted`` (a ``SynthConfig.to_dict()``); silent where it is absent (not generated data)."""
-    stamp = root / "synth_config.json"
-    if not stamp.is_file():
-        return
-    try:
-        found = json.loads(stamp.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as err:
-        log.warning("%s: unreadable (%s); cannot tell how %s was generated", stamp, err, root)
-        return
-    if not isinstance(found, dict):
-        found = {}
-    wanted = json.loads(json.dumps(dict(wanted)))  # tuples as lists, as the file has them
-    differ = sorted(k for k in {*found, *wanted} if found.get(k) != wanted.get(k))
-    if differ:
-        shown = ", ".join(f"{k}: {found.get(k, '-')} -> {wanted.get(k, '-')}" for k in differ[:6])
-        more = f" and {len(differ) - 6} more" if len(differ) > 6 else ""
-        log.warning(
-            "%s was generated with another SynthConfig than data.synthetic asks for (%s%s); "
-            "it is used as it is: delete the folder to generate the configured default",
-            root,
-            shown,
-            more,
-        )
-
-
 class BEVDataModule(pl.LightningDataModule):
     """SemanticKITTI-layout data (a real root or the built-in synthetic default) as batches.
 
@@ -571,11 +544,26 @@ class BEVDataModule(pl.LightningDataModule):
         older generator, say), a warning names the fields that differ and how to regenerate."""
         if self.synthetic is None:
             return
-        from bevmtl.data.synth import SynthConfig, generate_dataset
+        from bevmtl.data.synth import SynthConfig, generate_dataset, recorded_config_differences
 
         cfg = SynthConfig(**self.synthetic)
         if (self.root / "sequences").is_dir():
-            _warn_if_other_config(self.root, cfg.to_dict())
+            try:
+                differ = recorded_config_differences(self.root, cfg)
+            except (OSError, ValueError) as err:
+                log.warning("%s: cannot tell how it was generated (%s)", self.root, err)
+                return
+            if differ:
+                shown = ", ".join(f"{k}: {old} -> {new}" for k, old, new in differ[:6])
+                more = f" and {len(differ) - 6} more" if len(differ) > 6 else ""
+                log.warning(
+                    "%s was generated with another SynthConfig than data.synthetic asks for "
+                    "(%s%s); it is used as it is: delete the folder to generate the configured "
+                    "default",
+                    self.root,
+                    shown,
+                    more,
+                )
             return
         log.info("generating the synthetic default (%s) in %s", cfg, self.root)
         generate_dataset(self.root, cfg)

@@ -71,14 +71,17 @@ from bevmtl.data.synth.config import (
 )
 from bevmtl.data.synth.sensor import beam_elevations
 from bevmtl.data.synth.writer import (
+    CONFIG_FILE,
     KITTI_P_SEQ00,
     generate_dataset,
     generate_sequence,
+    recorded_config_differences,
     sequence_seed,
 )
 
 __all__ = [
     "BOX_CLASSES",
+    "CONFIG_FILE",
     "KITTI_P_SEQ00",
     "MAX_QUIET_SHARE",
     "Boxes",
@@ -89,6 +92,7 @@ __all__ = [
     "generate_sequence",
     "parse_overrides",
     "read_boxes",
+    "recorded_config_differences",
     "sequence_seed",
     "write_boxes",
 ]

@@ -8,6 +8,7 @@ import os
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -140,6 +141,32 @@ def sequence_seed(base_seed: int, index: int) -> int:
     return int(np.random.SeedSequence([base_seed, index]).generate_state(1)[0])
 
 
+#: The file beside ``sequences/`` that records the ``SynthConfig`` a dataset was generated with.
+CONFIG_FILE = "synth_config.json"
+
+
+def _config_text(cfg: SynthConfig) -> str:
+    return json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n"
+
+
+def recorded_config_differences(
+    root: str | os.PathLike[str], cfg: SynthConfig
+) -> list[tuple[str, Any, Any]] | None:
+    """The fields in which ``root``'s recorded config (``CONFIG_FILE``) differs from ``cfg``:
+    ``(field, recorded, wanted)`` sorted by field (``None`` for a field one side lacks); ``None``
+    where nothing is recorded (not generated data). Raises ``OSError`` or ``ValueError`` for an
+    unreadable record."""
+    path = Path(root) / CONFIG_FILE
+    if not path.is_file():
+        return None
+    found = json.loads(path.read_text(encoding="utf-8"))
+    if not isinstance(found, dict):
+        raise ValueError(f"{path}: not a JSON object")
+    wanted = json.loads(_config_text(cfg))  # as the file has them (tuples as lists)
+    keys = sorted({*found, *wanted})
+    return [(k, found.get(k), wanted.get(k)) for k in keys if found.get(k) != wanted.get(k)]
+
+
 def generate_dataset(
     root: str | os.PathLike[str],
     cfg: SynthConfig,
@@ -147,7 +174,7 @@ def generate_dataset(
     progress: Callable[[SynthSequenceInfo], None] | None = None,
 ) -> list[SynthSequenceInfo]:
     """Write ``cfg.num_sequences`` sequences ``root/sequences/00, 01, ...`` and
-    ``root/synth_config.json`` (the config used).
+    ``root/CONFIG_FILE`` (the config used).
 
     Each sequence is written atomically (see ``generate_sequence``); ``progress`` is called after
     each one.
@@ -162,9 +189,7 @@ def generate_dataset(
         infos.append(info)
         if progress is not None:
             progress(info)
-    atomic_write_text(
-        root / "synth_config.json", json.dumps(cfg.to_dict(), indent=2, sort_keys=True) + "\n"
-    )
+    atomic_write_text(root / CONFIG_FILE, _config_text(cfg))
     written = {info.path.name for info in infos}
     stale = sorted(p.name for p in (root / "sequences").iterdir() if p.name not in written)
     if stale:  # left alone: they may be someone's data, but they do not match this config
