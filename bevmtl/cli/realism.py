@@ -20,7 +20,6 @@ writes every statistic and score. A bad folder is a one-line error with exit sta
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import tempfile
@@ -132,14 +131,11 @@ def _synthetic_statistics(args: argparse.Namespace, cfg: SynthConfig | None) -> 
     assert cfg is not None
     with tempfile.TemporaryDirectory(prefix="bevmtl-realism-") as tmp:
         generate_dataset(tmp, cfg)
-        stats = pool(
+        changed = ", ".join(args.set) or "defaults"
+        return pool(
             [dataset_statistics(p) for p in sorted((Path(tmp) / "sequences").iterdir())],
-            "generated",
+            f"generated SynthConfig ({changed}; {cfg.num_sequences} sequences)",
         )
-    changed = ", ".join(args.set) or "defaults"
-    return dataclasses.replace(
-        stats, name=f"generated SynthConfig ({changed}; {cfg.num_sequences} sequences)"
-    )
 
 
 @cli_errors(PROG)

@@ -8,8 +8,9 @@
 #   0.1-0.2 m per scan is below one cell there and the model found none on real scans.)
 # - the default layer widths (1.49 GMAC at this grid; 4.6 GMAC at 480 x 320) and 4 epochs of
 #   the 36 training sequences (864 steps): 4x the cells of the 0.2 m grid cost 2.4x the time per
-#   step on a CPU (the 8-channel full-resolution layers). 4 epochs of 36 streets beat 8 epochs
-#   of 16 (the default before 2026-12-17) on the synthetic validation and on real scans;
+#   step on a CPU (the 8-channel full-resolution layers). 4 epochs of 36 streets scored a little
+#   higher on the synthetic validation than 8 epochs of 16 (the default before 2026-12-17); on
+#   real scans the difference was within what the training seed alone moves;
 # - no frame filter (min_moving_points=0): in the synthetic quiet stretches all traffic stops
 #   at once, and filtering those windows out hides every car standing in a driving lane from
 #   training, after which the network calls such cars moving;

@@ -95,9 +95,7 @@ def _ego_path(
     stops, share = rng.random() < cfg.ego_stop_share, float(rng.uniform(0.3, 1.0))
     wait = round(n * share) if stops else 0
     s = np.zeros(n)
-    pos, v = 0.0, min(v1, math.sqrt(v_turn**2 + 2 * a_plan * s_turn))
-    if wait:
-        v = 0.0
+    pos, v = 0.0, 0.0 if wait else min(v1, math.sqrt(v_turn**2 + 2 * a_plan * s_turn))
     for i in range(n):
         s[i] = pos
         if i < wait:
@@ -386,8 +384,7 @@ class _AgentSampler:
         m, st, a = self._spot(0.2, (-10.0, 45.0))
         d = 1 if rng.random() < 0.5 else -1
         size = (1.8, 0.5, float(rng.uniform(1.65, 1.8)))
-        if moving or rng.random() < 0.5:  # riding, or waiting in the bike lane (or, on a
-            # street without one, at the traffic lane's edge)
+        if moving or rng.random() < 0.5:  # in the bike lane, else at the traffic lane's edge
             u = -d * (st.lane_w + st.bike_w / 2 if st.bike_w > 0 else st.lane_w - 0.6)
             lo, hi = self.cfg.cyclist_speed_min, self.cfg.cyclist_speed_max
             speed = float(rng.uniform(lo, hi)) if moving else 0.0
