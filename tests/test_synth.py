@@ -912,11 +912,25 @@ def test_existing_default_made_with_another_config_is_kept_with_a_warning(
 
 
 def test_streets_without_a_bike_lane_bring_the_kerb_nearer() -> None:
-    cfg = SynthConfig(num_frames=4, num_azimuth=64)
+    cfg = SynthConfig(num_frames=4, num_azimuth=1024)
     with_lane = render._build_scene(cfg, 5)
     without = render._build_scene(dataclasses.replace(cfg, bike_lane_share=0.0), 5)
     a, b = with_lane.layout.main, without.layout.main
-    assert 1.2 <= a.bike_w <= 1.6 and b.bike_w == 0.0
+    assert b.bike_w == 0.0
+
+    def kerb_side_right(scene: Any) -> float:
+        """Lateral distance [m, LiDAR frame] of the nearest sidewalk or grass return to the
+        right of the sensor within 8 m ahead or behind, in the first scan."""
+        scan = scene.render(0, np.random.default_rng(0))
+        p, sem = scan.points, scan.semantic
+        right = np.isin(sem, (48, 72)) & (np.abs(p[:, 0]) < 8.0) & (p[:, 1] < 0)
+        return float(np.abs(p[right, 1]).min())
+
+    # the ego drives the right lane's centre: the kerb is lane/2 + bike lane + parking away
+    near, far = kerb_side_right(without), kerb_side_right(with_lane)
+    assert far == pytest.approx(a.lane_w / 2 + a.bike_w + a.park_w, abs=0.15)
+    assert near == pytest.approx(b.lane_w / 2 + b.park_w, abs=0.15)
+    assert far - near == pytest.approx(a.bike_w, abs=0.15)
     # the same draws otherwise: lanes, parking and sidewalks as wide as with the bike lane
     assert (a.lane_w, a.park_w, a.walk_w) == (b.lane_w, b.park_w, b.walk_w)
     assert b.half_width == pytest.approx(a.half_width - a.bike_w)
