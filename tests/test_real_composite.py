@@ -330,3 +330,76 @@ def test_eval_config_builds_the_composite_data_module(
     assert cfg.data.root == "data/real_composite"
     with pytest.raises(CompositeError, match=r"bevmtl-composite build .*missing"):
         composite_datamodule(str(tmp_path / "missing"))
+
+
+def test_real_metrics_by_hand(composite: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+    """Every person point found and 3 static points per scan marked moving inside the paper's
+    grid: walker IoU P / (P + 3 x 12 scans), recall 1, 3 false positives per scan everywhere."""
+    from bevmtl.cli.composite import real_metrics
+
+    root, info = composite
+
+    def three(sem: npt.NDArray[np.uint16], points: npt.NDArray[np.float32]) -> Any:
+        moving = sem == PERSON
+        pick = (sem == BACKGROUND_SEMANTIC) & (points[:, 0] > 5) & (points[:, 0] < 40)
+        pick &= (np.abs(points[:, 1]) < 9) & (points[:, 2] > -2.5) & (points[:, 2] < 1.0)
+        moving[np.flatnonzero(pick)[:3]] = True
+        return moving
+
+    _predict(root, tmp_path / "preds", three)
+    m = real_metrics(root, score_predictions(root, tmp_path / "preds", BEVGrid()))
+    walkers = sum(s["moving_points"] for r in _records(info, True) for s in r["scans"])
+    assert walkers > 0
+    assert m["real/moving_iou"] == pytest.approx(walkers / (walkers + 3 * 6 * NUM_SEQUENCES))
+    assert m["real/recall"] == 1.0
+    assert m["real/fp_per_scan"] == m["real/static_fp_per_scan"] == 3.0
+
+
+@pytest.mark.slow  # evaluates a checkpoint on 24 real scans (Lightning)
+def test_cli_runs_scores_a_sweep_and_the_report_adds_it(
+    composite: tuple[Path, dict[str, Any]],
+    tiny_ckpt: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``bevmtl-composite runs ROOT SWEEP``: each run's best checkpoint predicts the composite,
+    the figures go to RUN/real_composite.json, a run without a checkpoint is skipped, and
+    ``bevmtl-report`` shows the figures beside the run's own metrics."""
+    import shutil
+
+    import yaml
+
+    from bevmtl.cli.composite import main, real_metrics, score_grid
+    from bevmtl.cli.report import collect
+
+    root, _ = composite
+    sweep = tmp_path / "sweep"
+    for job, trained in (("0", True), ("1", False)):
+        run = sweep / job
+        (run / ".hydra").mkdir(parents=True)
+        (run / ".hydra" / "config.yaml").write_text(yaml.safe_dump({"seed": int(job)}))
+        if trained:
+            (run / "checkpoints").mkdir()
+            shutil.copy(tiny_ckpt, run / "checkpoints" / "best-epoch000.ckpt")
+            (run / "metrics.json").write_text(json.dumps({"best_model_score": 0.5}))
+    assert main(["runs", str(root), str(sweep)]) == 0
+    out = capsys.readouterr().out
+    assert f"| {sweep / '1'} | no best checkpoint (skipped) |" in out
+    record = json.loads((sweep / "0" / "real_composite.json").read_text())
+    assert record["checkpoint"].endswith("best-epoch000.ckpt")
+    # the figures are those of the predictions it wrote, inside the checkpoint's grid
+    grid = score_grid(str(tiny_ckpt), None)
+    assert grid.shape == (64, 64)
+    preds = sweep / "0" / "real_composite" / "predictions"
+    expected = real_metrics(root, score_predictions(root, preds, grid))
+    for key, value in expected.items():
+        assert record[key] == pytest.approx(value, nan_ok=True)
+    assert not (sweep / "1" / "real_composite.json").exists()
+    runs = {r.job: r for r in collect(sweep)}
+    assert runs[0].metrics["best_model_score"] == 0.5
+    assert runs[0].metrics["real/fp_per_scan"] == pytest.approx(expected["real/fp_per_scan"])
+    assert runs[1].status == "failed" and "real/fp_per_scan" not in runs[1].metrics
+    # a folder that is neither a run nor a sweep is named
+    with pytest.raises(SystemExit):
+        main(["runs", str(root), str(tmp_path)])
+    assert "neither a training run" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""What every command-line tool shares: one-line errors.
+"""What every command-line tool shares: one-line errors, and composing a packaged config.
 
 A bad input (a data file, a checkpoint, a grid, a manifest, an export setting, a config key) is
 reported as one line on stderr, ``bevmtl-<command>: error: <message naming the file or key>``,
@@ -13,11 +13,15 @@ import contextlib
 import os
 import sys
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
+from typing import TYPE_CHECKING
 
 from bevmtl.errors import BEVMTLError
 
-__all__ = ["EXIT_ERROR", "TRACEBACK_ENV", "cli_errors", "error_message"]
+if TYPE_CHECKING:
+    from omegaconf import DictConfig
+
+__all__ = ["EXIT_ERROR", "TRACEBACK_ENV", "cli_errors", "compose_config", "error_message"]
 
 # A third-party deprecation notice that Lightning prints on the first batch of every run; it says
 # nothing to a user of these tools and would break the one-line error contract on stderr.
@@ -80,3 +84,15 @@ def cli_errors(prog: str) -> Iterator[None]:
             raise
         print(f"{prog}: error: {message}", file=sys.stderr, flush=True)
         raise SystemExit(EXIT_ERROR) from None
+
+
+def compose_config(name: str, overrides: Sequence[str]) -> DictConfig:
+    """The packaged config ``name`` (``bevmtl/conf/<name>.yaml``: train, eval, ...) with Hydra
+    command-line ``overrides``, composed outside a Hydra app (for a tool that runs another's
+    job, as the main job runs training and evaluation)."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
+        return compose(name, overrides=list(overrides))

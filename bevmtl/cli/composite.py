@@ -5,23 +5,34 @@ Example::
     bevmtl-composite build data/real_composite --seed 0 --sequences 4
     bevmtl-eval ckpt_path=X.ckpt data=real_composite split=val predictions_dir=preds
     bevmtl-composite score data/real_composite preds
+    bevmtl-composite runs data/real_composite multirun/ablation/2026-12-17_10-00-00
 
 ``build`` writes ``ROOT/sequences/NN`` (00 .. N-1 with walking persons and parked cars, N .. 2N-1
 the same scans without persons) and ``ROOT/composite.json`` from the real scans under ``--shared``
 (default ``../shared/data``, relative to the current directory; see
 ``bevmtl.data.real_composite``). ``score`` prints per sequence the point-level moving IoU and the
 false-positive points per scan inside a BEV grid: the paper's, ``--grid NAME`` (conf/grid) or
-the one a checkpoint was trained on (``--ckpt``).
+the one a checkpoint was trained on (``--ckpt``). ``runs`` does both for training runs: each
+run folder's best checkpoint (``checkpoints/best*.ckpt``) predicts the composite (files under
+``RUN/real_composite/``) and is scored inside its own grid; the summary goes to
+``RUN/real_composite.json`` (``REAL_METRICS``), which ``bevmtl-report`` adds to the run's
+metrics, so a sweep's table and its ``--aggregate seed`` means carry the real-scan figures. A
+sweep folder (numbered run folders) stands for its runs; a run without a best checkpoint (it
+failed) is listed and skipped.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import sys
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
-from bevmtl.cli.common import cli_errors
+from bevmtl.cli.common import cli_errors, compose_config
 from bevmtl.data.real_composite import (
     CompositeScore,
     build_real_composite,
@@ -30,9 +41,21 @@ from bevmtl.data.real_composite import (
     total_score,
 )
 from bevmtl.errors import BEVMTLError
+from bevmtl.fileio import atomic_write_text
 from bevmtl.geometry import BEVGrid
 
-__all__ = ["build_parser", "main"]
+__all__ = [
+    "REAL_METRICS",
+    "build_parser",
+    "evaluate_on_composite",
+    "format_scores",
+    "main",
+    "real_metrics",
+    "score_runs",
+]
+
+#: A run folder's file of real-composite figures (``real_metrics``), read by ``bevmtl-report``.
+REAL_METRICS = "real_composite.json"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,6 +87,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     where.add_argument(
         "--grid", choices=("paper", "near", "small"), help="count them inside conf/grid/NAME"
+    )
+    r = sub.add_parser(
+        "runs",
+        help=f"predict and score with training runs' best checkpoints; writes RUN/{REAL_METRICS}",
+    )
+    r.add_argument("root", help="the composite root")
+    r.add_argument(
+        "runs", nargs="+", help="training output folders (with checkpoints/) or multirun sweeps"
     )
     return p
 
@@ -97,12 +128,22 @@ def _row(name: str, kind: str, score: CompositeScore) -> str:
     )
 
 
+def _movers(root: str | os.PathLike[str]) -> dict[str, bool]:
+    """Sequence name -> whether persons walk in it (composite.json)."""
+    info = read_composite_info(root)
+    return {str(s.get("name")): bool(s.get("movers")) for s in info["sequences"]}
+
+
 def score_table(root: str, predictions: str, grid: BEVGrid | None = None) -> str:
     """The markdown table of ``score_predictions`` per sequence, then pooled; false positives
     counted inside ``grid`` (default: the paper's)."""
-    info = read_composite_info(root)
-    movers = {str(s.get("name")): bool(s.get("movers")) for s in info["sequences"]}
-    scores = score_predictions(root, predictions, grid)
+    return format_scores(root, score_predictions(root, predictions, grid))
+
+
+def format_scores(root: str | os.PathLike[str], scores: Mapping[str, CompositeScore]) -> str:
+    """The markdown table of per-sequence ``scores`` of the composite at ``root``: a row per
+    sequence, then pooled over those with persons, those without, and all."""
+    movers = _movers(root)
     rows = [
         "| sequence | persons | scans | moving pts | TP | FP | FN | moving IoU | FP/scan in grid |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -117,6 +158,100 @@ def score_table(root: str, predictions: str, grid: BEVGrid | None = None) -> str
             rows.append(_row(label, kind, total_score(part)))
     rows.append(_row("all", "both", total_score(scores)))
     return "\n".join(rows)
+
+
+def evaluate_on_composite(
+    ckpt: str | os.PathLike[str], root: str | os.PathLike[str], out: str | os.PathLike[str]
+) -> dict[str, CompositeScore]:
+    """Predict every sequence of the composite at ``root`` with ``ckpt`` (``bevmtl-eval``:
+    metrics and ``.label`` files under ``out/predictions``) and score the predictions, false
+    positives counted inside the checkpoint's own BEV grid; per sequence, as ``score_predictions``.
+    """
+    from bevmtl.cli.eval import evaluate
+
+    cfg = compose_config(
+        "eval",
+        [
+            f"ckpt_path={ckpt}",
+            "data=real_composite",
+            f"data.root={root}",
+            f"paths.output_dir={out}",
+            "split=val",
+        ],
+    )
+    holder: dict[str, Any] = {}
+    evaluate(cfg, keep=holder)  # its data module carries the checkpoint's grid
+    grid = holder["datamodule"].grid
+    return score_predictions(root, Path(out) / "predictions", grid)
+
+
+def real_metrics(
+    root: str | os.PathLike[str], scores: Mapping[str, CompositeScore]
+) -> dict[str, float]:
+    """The run-level figures of per-sequence ``scores``: moving point IoU and recall of the
+    walkers' points (pooled over the sequences with persons) and false-positive points per
+    scan inside the grid (over the twins without persons, and over all)."""
+    movers = _movers(root)
+    walk = total_score({k: v for k, v in scores.items() if movers.get(k)})
+    still = total_score({k: v for k, v in scores.items() if not movers.get(k)})
+    every = total_score(scores)
+    found = walk.tp + walk.fn
+    return {
+        "real/moving_iou": walk.moving_iou,
+        "real/recall": walk.tp / found if found else float("nan"),
+        "real/fp_per_scan": every.fp_per_scan,
+        "real/static_fp_per_scan": still.fp_per_scan,
+    }
+
+
+def _best_checkpoint(run: Path) -> Path | None:
+    """The run's best checkpoint (``checkpoints/best*.ckpt``; the newest where several)."""
+    found = sorted((run / "checkpoints").glob("best*.ckpt"), key=lambda p: p.stat().st_mtime)
+    return found[-1] if found else None
+
+
+def _run_folders(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """Run folders: a folder with ``checkpoints/`` is a run; else its numbered subfolders are
+    (a Hydra multirun sweep), in job order."""
+    runs: list[Path] = []
+    for raw in paths:
+        path = Path(raw)
+        if not path.is_dir():
+            raise BEVMTLError(f"{path}: no such run or sweep folder")
+        if (path / "checkpoints").is_dir():
+            runs.append(path)
+            continue
+        jobs = sorted(
+            (p for p in path.iterdir() if p.is_dir() and p.name.isdigit()),
+            key=lambda p: int(p.name),
+        )
+        if not jobs:
+            raise BEVMTLError(
+                f"{path}: neither a training run (no checkpoints/) nor a sweep (no numbered runs)"
+            )
+        runs.extend(jobs)
+    return runs
+
+
+def score_runs(
+    root: str | os.PathLike[str], runs: Sequence[str | os.PathLike[str]]
+) -> list[tuple[Path, dict[str, float] | None]]:
+    """Predict and score the composite at ``root`` with each run's best checkpoint; write each
+    run's ``real_metrics`` to ``RUN/real_composite.json`` (atomically) and return them (None for
+    a run without a best checkpoint, which is skipped)."""
+    read_composite_info(root)  # a missing or unbuilt composite fails before any model is loaded
+    done: list[tuple[Path, dict[str, float] | None]] = []
+    for run in _run_folders(runs):
+        ckpt = _best_checkpoint(run)
+        if ckpt is None:
+            done.append((run, None))
+            continue
+        scores = evaluate_on_composite(ckpt, root, run / "real_composite")
+        metrics = real_metrics(root, scores)
+        record = {**metrics, "checkpoint": str(ckpt), "composite": str(root)}
+        atomic_write_text(run / REAL_METRICS, json.dumps(record, indent=2) + "\n")
+        done.append((run, metrics))
+    return done
 
 
 @cli_errors("bevmtl-composite")
@@ -148,6 +283,19 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
         print(f"wrote {len(info['sequences'])} sequences and composite.json to {args.root}")
+    elif args.command == "runs":
+        print("| run | walker IoU | walker recall | FP/scan in grid | FP/scan, no persons |")
+        print("|---|---|---|---|---|")
+        for run, m in score_runs(args.root, args.runs):
+            if m is None:
+                print(f"| {run} | no best checkpoint (skipped) | | | |", flush=True)
+                continue
+            print(
+                f"| {run} | {_fmt(m['real/moving_iou'])} | {_fmt(m['real/recall'])} | "
+                f"{_fmt(m['real/fp_per_scan'], 1)} | {_fmt(m['real/static_fp_per_scan'], 1)} |",
+                flush=True,
+            )
+        print(f"wrote {REAL_METRICS} into each scored run folder")
     else:
         grid = score_grid(args.ckpt, args.grid)
         x, y = grid.x_range, grid.y_range

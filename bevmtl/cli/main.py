@@ -27,23 +27,14 @@ from typing import Any
 
 import numpy as np
 import torch
-from hydra import compose, initialize_config_module
-from hydra.core.global_hydra import GlobalHydra
-from omegaconf import DictConfig
 
-from bevmtl.cli.common import cli_errors
+from bevmtl.cli.common import cli_errors, compose_config
 from bevmtl.config import register_resolvers
 from bevmtl.viz import frames_rgb, save_png, upscale
 
 log = logging.getLogger("bevmtl.main")
 
 DATA_KEYS = ("data", "paths.data_dir")
-
-
-def _compose(name: str, overrides: list[str]) -> DictConfig:
-    GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
-        return compose(name, overrides=overrides)
 
 
 def _pictures(model: Any, dataset: Any, out: Path, count: int) -> list[Path]:
@@ -90,23 +81,10 @@ def _real_composite(ckpt: str, out: Path, root: Path) -> str:
     """Evaluate ``ckpt`` on the real-scan composite at ``root`` (predictions under
     ``out/real_composite``) and return the score table: moving point IoU and false positives
     per scan inside the checkpoint's grid."""
-    from bevmtl.cli.composite import score_table
-    from bevmtl.cli.eval import evaluate
+    from bevmtl.cli.composite import evaluate_on_composite, format_scores
 
-    folder = out / "real_composite"
-    cfg = _compose(
-        "eval",
-        [
-            f"ckpt_path={ckpt}",
-            "data=real_composite",
-            f"data.root={root}",
-            f"paths.output_dir={folder}",
-            "split=val",
-        ],
-    )
-    holder: dict[str, Any] = {}
-    evaluate(cfg, keep=holder)  # its data module carries the checkpoint's grid
-    return score_table(str(root), str(folder / "predictions"), holder["datamodule"].grid)
+    scores = evaluate_on_composite(ckpt, root, out / "real_composite")
+    return format_scores(root, scores)
 
 
 def run(
@@ -118,14 +96,16 @@ def run(
     from bevmtl.cli.train import train
 
     t0 = time.perf_counter()
-    train_cfg = _compose("train", ["experiment=quickstart", f"paths.output_dir={out}", *overrides])
+    train_cfg = compose_config(
+        "train", ["experiment=quickstart", f"paths.output_dir={out}", *overrides]
+    )
     fit = train(train_cfg)
     t_train = time.perf_counter() - t0
     best = fit.get("best_model_path")
     if not best:
         raise RuntimeError("training wrote no checkpoint")
     data_overrides = [o for o in overrides if o.split("=")[0].lstrip("+~").startswith(DATA_KEYS)]
-    eval_cfg = _compose(  # the grid, channels and T come from the checkpoint
+    eval_cfg = compose_config(  # the grid, channels and T come from the checkpoint
         "eval",
         [
             f"ckpt_path={best}",

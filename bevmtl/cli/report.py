@@ -5,7 +5,8 @@
     bevmtl-report multirun/... --metrics val/motion/bev_iou val/motion/point_iou
 
 Each run folder (``<sweep dir>/<job number>/``) holds Hydra's ``.hydra/config.yaml`` and
-``overrides.yaml`` and, when the run finished, the ``metrics.json`` that ``bevmtl-train`` writes.
+``overrides.yaml`` and, when the run finished, the ``metrics.json`` that ``bevmtl-train`` writes,
+plus the real-scan figures of ``real_composite.json`` where ``bevmtl-composite runs`` scored it.
 A row per run: its label (the config's ``label``, else its overrides), ``ok`` or ``failed``
 (no ``metrics.json``; the last error line of its log is shown), the configuration that differs
 from the other runs (every flattened key whose value is not the same in all runs), and the
@@ -42,6 +43,7 @@ from typing import Any
 import yaml
 
 from bevmtl.cli.common import cli_errors
+from bevmtl.cli.composite import REAL_METRICS
 from bevmtl.errors import BEVMTLError
 from bevmtl.fileio import atomic_write_text
 
@@ -66,6 +68,9 @@ DEFAULT_METRICS: tuple[str, ...] = (
     "val/motion/bev_iou",
     "val/motion/bev_iou_skip_empty",
     "val/motion/point_iou",
+    "real/moving_iou",
+    "real/recall",
+    "real/fp_per_scan",
     "model/parameters",
     "time/fit_s",
 )
@@ -83,7 +88,8 @@ class RunResult:
         status: ``"ok"`` or ``"failed"``; error: why a run failed (its last error line).
         config: the run's composed config, flattened to ``dotted.key -> value``.
         overrides: the command-line overrides of the run.
-        metrics: what ``metrics.json`` holds.
+        metrics: what ``metrics.json`` holds, and the ``real/...`` figures of
+            ``real_composite.json`` (``bevmtl-composite runs``) where the run has one.
     """
 
     path: Path
@@ -142,6 +148,13 @@ def _read_run(run: Path) -> RunResult:
             result.status = "ok"
         except json.JSONDecodeError as err:
             result.error = f"{metrics_path}: not JSON ({err})"
+        real_path = run / REAL_METRICS
+        if result.status == "ok" and real_path.exists():
+            try:
+                real = json.loads(real_path.read_text())
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{real_path}: not JSON ({err})") from err
+            result.metrics.update({k: v for k, v in real.items() if k.startswith("real/")})
     else:
         result.error = _last_error(run)
     return result
