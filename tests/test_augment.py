@@ -1,5 +1,5 @@
-"""Augmentations of a window: cut-and-paste motion, flip / rotation / scaling / dropout, configs,
-the frame filter after augmentation, and the before/after picture."""
+"""Augmentations of a window: cut-and-paste motion, frozen windows, flip / rotation / scaling /
+dropout, configs, the frame filter after augmentation, and the before/after picture."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from bevmtl.config import build, register_resolvers
 from bevmtl.data.augment import (
     Compose,
     CutPasteMotion,
+    FrozenWindow,
     RandomFlip,
     RandomPointDropout,
     RandomRotation,
@@ -244,6 +245,81 @@ def test_cutpaste_keeps_padded_frames_shared() -> None:
     assert moving_points(out.frames[0]) > 0
 
 
+# ----------------------------------------------------------------------------- frozen windows
+
+
+def _moving_window() -> Window:
+    """``_window()`` whose car moves 1 m along x a scan (raw 252, box moving), sensors apart."""
+    frames = []
+    for k in range(3):
+        f = _frame()
+        assert f.semantic is not None and f.instance is not None
+        car = f.instance == 7
+        pts = f.points.copy()
+        pts[car, 0] -= k  # the car was 1 m further back in each older scan
+        frames.append(replace(f, points=pts, semantic=np.where(car, MOVING_CAR, f.semantic)))
+    window = replace(_window(), frames=tuple(frames))
+    assert window.boxes is not None
+    boxes = replace(window.boxes, moving=np.array([True]))
+    origins = np.array([[0.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [-2.0, 0.0, 0.0]])
+    return replace(window, boxes=boxes, origins=origins)
+
+
+def test_frozen_window_copies_scan_t_and_labels_it_static() -> None:
+    window = _moving_window()
+    out = FrozenWindow(p=1.0, max_dropout=0.3, point_noise=0.01, pose_noise=0.02)(
+        window, np.random.default_rng(3)
+    )
+    current = window.frames[0]
+    assert current.semantic is not None
+    # scan t keeps its points; its moving car becomes a static car, nothing else changes
+    np.testing.assert_array_equal(out.frames[0].points, current.points)
+    expected = np.where(current.semantic == MOVING_CAR, CAR, current.semantic)
+    np.testing.assert_array_equal(out.frames[0].semantic, expected)
+    assert all(moving_points(f) == 0 for f in out.frames)
+    car_t = _centroid(current, 7)
+    grown = CAR_BOX + np.array([0, 0, 0, 0.3, 0.3, 0.3, 0])  # the box, 15 cm more on each side
+    for copy in out.frames[1:]:
+        assert copy.semantic is not None and copy.instance is not None
+        assert 0.65 * len(current.points) <= len(copy.points) < len(current.points)
+        # the car sits where scan t has it (not 1 or 2 m back), give or take the noise
+        np.testing.assert_allclose(_centroid(copy, 7), car_t, atol=0.1)
+        assert set(np.unique(copy.semantic)) <= set(np.unique(expected))
+        # labels travel with their points: every car point of the copy lies in the car's box
+        assert _inside(copy.points[copy.instance == 7], grown).all()
+    # the copies are new looks, not the same points: noise of about point_noise per axis
+    # (plus one shift per copy), and no two copies alike
+    a, b = out.frames[1], out.frames[2]
+    road_z = a.points[a.semantic == ROAD, 2]  # type: ignore[operator]
+    assert 0.005 < float(np.std(road_z)) < 0.02
+    assert len(a.points) != len(b.points) or not np.array_equal(a.points, b.points)
+    assert out.boxes is not None and not out.boxes.moving.any()
+    np.testing.assert_array_equal(out.origins, np.zeros((3, 3)))
+    # the input is left as it is
+    assert moving_points(window.frames[1]) > 0 and window.boxes is not None
+    assert window.boxes.moving.all()
+
+
+def test_frozen_window_without_noise_is_exact_copies() -> None:
+    out = FrozenWindow(p=1.0, max_dropout=0.0, point_noise=0.0, pose_noise=0.0).apply(
+        _moving_window(), np.random.default_rng(0)
+    )
+    for copy in out.frames[1:]:
+        np.testing.assert_array_equal(copy.points, out.frames[0].points)
+        np.testing.assert_array_equal(copy.semantic, out.frames[0].semantic)
+
+
+def test_frozen_window_probability_and_parameters() -> None:
+    window = _moving_window()
+    assert FrozenWindow(p=0.0)(window, np.random.default_rng(0)) is window
+    with pytest.raises(ValueError, match=r"FrozenWindow\.max_dropout"):
+        FrozenWindow(max_dropout=1.0)
+    with pytest.raises(ValueError, match=r"FrozenWindow\.pose_noise"):
+        FrozenWindow(pose_noise=-0.1)
+    with pytest.raises(ValueError, match=r"FrozenWindow\.p"):
+        FrozenWindow(p=2.0)
+
+
 # ----------------------------------------------------------------------------- geometry
 
 
@@ -368,6 +444,12 @@ def test_every_augment_config_composes_and_runs(name: str) -> None:
     assert len(out.frames) == 3
     if "cutpaste" in name:
         assert moving_points(out.frames[0]) > 0
+    if name == "frozen":  # p < 1 in the preset: it runs, and freezes a window when drawn
+        frozen = pipeline.transforms[0]
+        assert isinstance(frozen, FrozenWindow)
+        assert (
+            moving_points(frozen.apply(_moving_window(), np.random.default_rng(0)).frames[0]) == 0
+        )
 
 
 # ----------------------------------------------------------------------------- data module

@@ -15,6 +15,7 @@ from bevmtl.data.labels import (
     SEMANTIC,
     STATIC,
     MotionLabelMap,
+    as_static,
 )
 from bevmtl.data.semantickitti import read_label, write_label, write_predictions
 
@@ -129,6 +130,18 @@ def test_motion_of_labels_read_from_disk(tmp_path: Path) -> None:
         MotionLabelMap.default().motion(sem),
         [IGNORE, IGNORE, STATIC, STATIC, MOVING, MOVING, STATIC],
     )
+
+
+def test_as_static_by_hand() -> None:
+    # moving-car, -bicyclist, -person, -motorcyclist, -on-rails, -bus, -truck, -other-vehicle,
+    # moving of no class, then ids that are static already (car, road, person, 9, 0)
+    raw = np.array([252, 253, 254, 255, 256, 257, 258, 259, 251, 10, 40, 30, 9, 0], np.uint16)
+    out = as_static(raw)
+    assert out.dtype == np.uint16
+    np.testing.assert_array_equal(out, [10, 31, 30, 32, 20, 13, 18, 20, 9, 10, 40, 30, 9, 0])
+    table = MotionLabelMap.default()
+    assert not (table.motion(as_static(np.arange(1 << 16, dtype=np.uint16))) == MOVING).any()
+    np.testing.assert_array_equal(raw[:3], [252, 253, 254])  # the input is not modified
 
 
 def test_to_raw() -> None:

@@ -33,7 +33,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bevmtl.data.boxes import Boxes
-from bevmtl.data.labels import MOVING, SEMANTIC, MotionLabelMap
+from bevmtl.data.labels import MOVING, SEMANTIC, MotionLabelMap, as_static
 from bevmtl.data.motion import compensate_window
 from bevmtl.data.semantickitti import Frame, Window
 from bevmtl.geometry import rigid_transform_rows
@@ -42,6 +42,7 @@ __all__ = [
     "GROUND_IDS",
     "Compose",
     "CutPasteMotion",
+    "FrozenWindow",
     "RandomFlip",
     "RandomPointDropout",
     "RandomRotation",
@@ -226,6 +227,70 @@ class RandomPointDropout(WindowTransform):
             )
 
         return replace(window, frames=_map_frames(window, drop))
+
+
+class FrozenWindow(WindowTransform):
+    """A window in which nothing moved: every past scan becomes a fresh look at scan t.
+
+    A network that calls a wall or a standing person moving when the past scans show it in the
+    same place has learnt what movers look like, not how they move. In such a window the past
+    scans ``k >= 1`` are replaced by copies of scan t (already in frame t, as ``Compose``
+    compensates first), so every object is where scan t has it and every label becomes static
+    (``bevmtl.data.labels.as_static``: moving-person -> person, ...). Each copy differs from scan
+    t as a second look at a static world does: it keeps each point with probability ``1 - r``
+    (``r`` uniform in ``[0, max_dropout]``, drawn per copy), every point moves by Gaussian noise
+    of ``point_noise`` metres per axis (range noise), and the whole copy by one horizontal shift
+    of ``pose_noise`` metres per axis (the pose error of SLAM poses, 1-3 cm a scan). Boxes stay,
+    marked not moving; the copies' sensor origins are scan t's.
+
+    Args:
+        p: probability of freezing a window.
+        max_dropout: largest share of scan t's points a copy loses, in ``[0, 1)``.
+        point_noise, pose_noise: standard deviations [m] of the per-point and per-copy offsets.
+    """
+
+    def __init__(
+        self,
+        p: float = 0.1,
+        max_dropout: float = 0.3,
+        point_noise: float = 0.01,
+        pose_noise: float = 0.02,
+    ) -> None:
+        if not 0.0 <= max_dropout < 1.0:
+            raise ValueError(f"FrozenWindow.max_dropout must be in [0, 1), got {max_dropout}")
+        for name, value in (("point_noise", point_noise), ("pose_noise", pose_noise)):
+            if not 0.0 <= value < 1.0:
+                raise ValueError(f"FrozenWindow.{name} must be in [0, 1) metres, got {value}")
+        self.p = _check_probability("FrozenWindow", p)
+        self.max_dropout = float(max_dropout)
+        self.point_noise = float(point_noise)
+        self.pose_noise = float(pose_noise)
+
+    def apply(self, window: Window, rng: np.random.Generator) -> Window:
+        current = window.frames[0]
+        semantic = None if current.semantic is None else as_static(current.semantic)
+        frames = [replace(current, semantic=semantic)]
+        for _ in range(1, window.num_frames):
+            keep = rng.random(len(current.points)) >= rng.uniform(0.0, self.max_dropout)
+            pts = current.points[keep].copy()  # (M, 4) x, y, z [m] in frame t, remission
+            shift = np.zeros(3)
+            shift[:2] = rng.normal(0.0, self.pose_noise, 2)
+            pts[:, :3] += (rng.normal(0.0, self.point_noise, (len(pts), 3)) + shift).astype(
+                np.float32
+            )
+            frames.append(
+                replace(
+                    current,
+                    points=pts,
+                    semantic=None if semantic is None else semantic[keep],
+                    instance=None if current.instance is None else current.instance[keep],
+                )
+            )
+        boxes = window.boxes
+        if boxes is not None:
+            boxes = replace(boxes, moving=np.zeros(len(boxes), dtype=bool))
+        origins = np.repeat(window.sensor_origins()[:1], window.num_frames, axis=0)
+        return replace(window, frames=tuple(frames), boxes=boxes, origins=origins)
 
 
 class _Occupancy:

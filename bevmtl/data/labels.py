@@ -32,7 +32,9 @@ __all__ = [
     "RAW_STATIC",
     "SEMANTIC",
     "STATIC",
+    "STATIC_OF_MOVING",
     "MotionLabelMap",
+    "as_static",
 ]
 
 STATIC = 0
@@ -76,6 +78,33 @@ SEMANTIC: dict[str, int] = {
     "moving-truck": 258,
     "moving-other-vehicle": 259,
 }
+
+
+#: Raw moving id -> the raw id of the same class standing still (moving-on-rails, which has no
+#: static class among ``SEMANTIC``, becomes other-vehicle; 251, moving of unknown class, becomes
+#: 9, static of unknown class).
+STATIC_OF_MOVING: dict[int, int] = {
+    RAW_MOVING: RAW_STATIC,
+    252: SEMANTIC["car"],
+    253: SEMANTIC["bicyclist"],
+    254: SEMANTIC["person"],
+    255: SEMANTIC["motorcyclist"],
+    256: SEMANTIC["other-vehicle"],
+    257: SEMANTIC["bus"],
+    258: SEMANTIC["truck"],
+    259: SEMANTIC["other-vehicle"],
+}
+
+
+_STATIC_TABLE = np.arange(1 << 16, dtype=np.uint16)
+_STATIC_TABLE[list(STATIC_OF_MOVING)] = list(STATIC_OF_MOVING.values())
+
+
+def as_static(semantic: npt.NDArray[np.uint16]) -> npt.NDArray[np.uint16]:
+    """Raw ids ``(N,) uint16`` with every moving id (251..259) replaced by the static id of its
+    class (``STATIC_OF_MOVING``), other ids kept: the labels of the same points had their
+    objects stood still."""
+    return _STATIC_TABLE[semantic]
 
 
 def _default_table() -> npt.NDArray[np.uint8]:

@@ -1,15 +1,16 @@
 # @package _global_
 # The shared setup of the paper's Table 2 ablation rows (experiment=ablation_*, each of which
 # includes this file and nothing else). What it takes from experiment=quickstart, stated here:
-# LiMoSeg alone (no backbone) on the synthetic default on the small grid (0.2 m, 128 x 96
-# cells), weighted cross-entropy plus Lovasz-softmax, no frame filter, batch 4, cached samples.
+# LiMoSeg alone (no backbone) on the synthetic default on its grid (grid=near: 0.1 m, 256 x 192
+# cells, where a walker's step is one or two cells), weighted cross-entropy plus Lovasz-softmax,
+# no frame filter, batch 4, cached samples.
 # Its own: the default (narrower) layer widths and a fixed budget of 400 optimizer steps with a
 # step-wise cosine schedule, so every row gets the same.
 #   bevmtl-train -m 'experiment=glob(ablation_*)'
 #   bevmtl-report multirun/<date>/<time>            # the table (Markdown and CSV)
 defaults:
   - override /data: synthetic
-  - override /grid: small
+  - override /grid: near
   - override /task: [motion]
   - override /loss@tasks.motion.losses: wce_lovasz
   - override /backbone: none
