@@ -469,14 +469,14 @@ def quiet_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _quiet_datamodule(root: Path, augment: Compose | None, **kwargs: object) -> BEVDataModule:
+    args: dict[str, object] = {"min_moving_points": 20, **kwargs}
     return BEVDataModule(
         str(root),
         splits={"train": ["00"], "val": ["00"]},
         test_split="val",
         grid=BEVGrid(x_range=(0, 25.6), y_range=(-12.8, 12.8), resolution=0.2),
-        min_moving_points=20,
         augment=augment,
-        **kwargs,  # type: ignore[arg-type]
+        **args,  # type: ignore[arg-type]
     )
 
 
@@ -530,6 +530,55 @@ def test_dataset_stream_is_reproducible(quiet_root: Path) -> None:
     a, b = first_samples(), first_samples()
     for x, y in zip(a, b, strict=True):
         np.testing.assert_array_equal(x, y)
+
+
+def test_plan_draws_first_and_run_follows_it() -> None:
+    pipeline = Compose([FrozenWindow(p=0.5), RandomFlip(p=0.5), RandomRotation(10.0, p=0.5)])
+    plans = {pipeline.plan(np.random.default_rng(s)) for s in range(40)}
+    assert len(plans) == 8  # each transform drawn on its own
+    # the same stream in one call or in two steps
+    a = pipeline(_moving_window(), np.random.default_rng(21))
+    rng = np.random.default_rng(21)
+    b = pipeline.run(_moving_window(), rng, pipeline.plan(rng))
+    for fa, fb in zip(a.frames, b.frames, strict=True):
+        np.testing.assert_array_equal(fa.points, fb.points)
+    # an all-False plan is the compensated window itself; a wrong-sized plan is refused
+    none = pipeline.run(_moving_window(), rng, (False, False, False))
+    ref = compensate_window(_moving_window())
+    for fa, fb in zip(none.frames, ref.frames, strict=True):
+        np.testing.assert_array_equal(fa.points, fb.points)
+    with pytest.raises(ValueError, match="plan of 2 flags for 3"):
+        pipeline.run(_moving_window(), rng, (True, False))
+
+
+def test_draws_that_apply_nothing_use_the_cached_sample(quiet_root: Path, tmp_path: Path) -> None:
+    """With no frame filter, a window whose draw applies no transform is the unaugmented
+    sample: it is read from (and written to) the cache; a frozen draw is made afresh."""
+    frozen = Compose([FrozenWindow(p=0.5)], seed=4)
+    plain = _quiet_datamodule(quiet_root, None, min_moving_points=0, cache=True)
+    aug = _quiet_datamodule(
+        quiet_root, frozen, min_moving_points=0, cache=True, cache_dir=str(tmp_path / "c")
+    )
+    plain.setup("fit")
+    aug.setup("fit")
+    ds, ref = aug.datasets["train"], plain.datasets["train"]
+    drawn = [any(frozen.plan(ds.generator(0, i))) for i in range(len(ds))]
+    assert any(drawn) and not all(drawn)
+    for i, applied in enumerate(drawn):
+        sample, base = ds[i], ref[i]
+        cached = ds._cache_path(ds.items[i])
+        assert cached is not None and cached.exists() is not applied
+        if applied:  # the frozen window: every cell static
+            assert not (sample["motion"] == 1).any()
+        else:
+            for key in ("bev", "point_cells", "motion", "point_motion"):
+                np.testing.assert_array_equal(sample[key].numpy(), base[key].numpy())
+    # a frame filter may redraw: then every draw is made afresh and nothing is cached
+    filtered = _quiet_datamodule(quiet_root, frozen, cache=True, cache_dir=str(tmp_path / "f"))
+    filtered.setup("fit")
+    fds = filtered.datasets["train"]
+    fds[0]
+    assert not (tmp_path / "f").exists() or not any((tmp_path / "f").rglob("*.npz"))
 
 
 def test_viz_renders_before_and_after(quiet_root: Path, tmp_path: Path) -> None:

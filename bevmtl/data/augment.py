@@ -93,9 +93,13 @@ class WindowTransform(ABC):
     p: float = 1.0
 
     def __call__(self, window: Window, rng: np.random.Generator) -> Window:
-        if rng.random() >= self.p:
+        if not self.draw(rng):
             return window
         return self.apply(window, rng)
+
+    def draw(self, rng: np.random.Generator) -> bool:
+        """Whether to apply it to a window (one uniform draw, true with probability ``p``)."""
+        return bool(rng.random() < self.p)
 
     @abstractmethod
     def apply(self, window: Window, rng: np.random.Generator) -> Window:
@@ -615,9 +619,26 @@ class Compose:
 
     def __call__(self, window: Window, rng: np.random.Generator | None = None) -> Window:
         rng = np.random.default_rng(self.seed) if rng is None else rng
+        return self.run(window, rng, self.plan(rng))
+
+    def plan(self, rng: np.random.Generator) -> tuple[bool, ...]:
+        """Which transforms apply to a window, drawn before it is read: a ``WindowTransform``'s
+        ``draw``, in order; any other callable always runs (it draws for itself). A plan of
+        nothing but False leaves the window as ``compensate_window`` makes it, so a data set
+        may use its cached unaugmented sample instead of reading and rasterising the scans."""
+        return tuple(
+            t.draw(rng) if isinstance(t, WindowTransform) else True for t in self.transforms
+        )
+
+    def run(self, window: Window, rng: np.random.Generator, plan: Sequence[bool]) -> Window:
+        """Motion-compensate ``window``, then apply the transforms that ``plan`` (from
+        ``plan(rng)``) selects, with their own draws from ``rng``."""
+        if len(plan) != len(self.transforms):
+            raise ValueError(f"a plan of {len(plan)} flags for {len(self.transforms)} transforms")
         window = compensate_window(window)
-        for t in self.transforms:
-            window = t(window, rng)
+        for t, chosen in zip(self.transforms, plan, strict=True):
+            if chosen:
+                window = t.apply(window, rng) if isinstance(t, WindowTransform) else t(window, rng)
         return window
 
     def __repr__(self) -> str:

@@ -44,7 +44,7 @@ import pytorch_lightning as pl
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from bevmtl.data.augment import moving_points
+from bevmtl.data.augment import Compose, moving_points
 from bevmtl.data.bev import DEFAULT_CHANNELS, BEVEncoder, LabelRule
 from bevmtl.data.boxes import Boxes
 from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
@@ -198,8 +198,10 @@ class WindowDataset(Dataset[dict[str, Any]]):
         label_map: raw id -> motion class.
         items: optional subset of ``index.items`` positions (the frame filter's survivors).
         augment: optional transform applied to the window before rasterisation.
-        cache_dir: optional folder for preprocessed samples (``.npz``, written atomically);
-            only used without augmentation.
+        cache_dir: optional folder for preprocessed samples (``.npz``, written atomically) of
+            unaugmented windows: used without augmentation, and with it for the draws that
+            apply no transform (a ``Compose`` whose ``plan`` is all False, when there is no
+            frame filter after augmentation), which equal the unaugmented sample.
         min_moving_points: with ``augment``, a draw whose frame t has fewer moving points is
             redrawn up to ``redraws`` times (the frame filter after augmentation).
         box_spec: detection labels to add to each sample (``BoxSpec``), or None.
@@ -231,7 +233,7 @@ class WindowDataset(Dataset[dict[str, Any]]):
         self.label_map = label_map
         self.items = list(range(len(index))) if items is None else list(items)
         self.augment = augment
-        self.cache_dir = Path(cache_dir) if cache_dir is not None and augment is None else None
+        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
         self.min_moving_points = min_moving_points
         self.redraws = redraws
         self.short_draws = 0  # kept windows whose every redraw fell short of the filter
@@ -240,9 +242,20 @@ class WindowDataset(Dataset[dict[str, Any]]):
         """The augmentation draws of the sample at ``position`` in epoch ``epoch``."""
         return sample_rng(int(getattr(self.augment, "seed", 0)), epoch, position)
 
-    def _augmented(self, window: Window, epoch: int, position: int) -> Window:
+    def _plan(self, rng: np.random.Generator) -> tuple[bool, ...] | None:
+        """The transforms the first draw applies (``Compose.plan``); None for another kind of
+        augmentation, or where a frame filter may redraw it."""
+        if not isinstance(self.augment, Compose) or self.min_moving_points > 0:
+            return None
+        return self.augment.plan(rng)
+
+    def _augmented(
+        self, window: Window, rng: np.random.Generator, plan: Sequence[bool] | None
+    ) -> Window:
         assert self.augment is not None
-        rng = self.generator(epoch, position)
+        if plan is not None:
+            assert isinstance(self.augment, Compose)
+            return self.augment.run(window, rng, plan)  # no frame filter: never redrawn
         out = self.augment(window, rng)
         if self.min_moving_points <= 0:
             return out
@@ -267,14 +280,19 @@ class WindowDataset(Dataset[dict[str, Any]]):
         epoch, i = split_key(key, len(self.items))  # EpochSampler keys; a plain position is epoch 0
         k = self.items[i]
         seq, t = self.index.items[k]
-        path = self._cache_path(k)
+        rng = self.generator(epoch, i) if self.augment is not None else None
+        plan = self._plan(rng) if rng is not None else None
+        # a draw that applies no transform is the unaugmented sample: read it from the cache
+        augmenting = rng is not None and (plan is None or any(plan))
+        path = None if augmenting else self._cache_path(k)
         # a cached sample is used only while every file it was made from is unchanged
         stamp = _sample_stamp(self.index, k) if path is not None else ""
         arrays = _read_cached(path, stamp) if path is not None else None
         if arrays is None:
             window = self.index[k]
-            if self.augment is not None:
-                window = self._augmented(window, epoch, i)
+            if augmenting:
+                assert rng is not None
+                window = self._augmented(window, rng, plan)
             enc = self.encoder.encode_window(window, self.label_map)
             arrays = {"bev": enc.bev, "point_cells": enc.cells, "padded": np.array(enc.padded)}
             if enc.motion is not None and enc.point_motion is not None:
