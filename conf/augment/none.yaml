@@ -1,3 +1,3 @@
 # @package data
-# No augmentation (the default). Other presets: standard, cutpaste, cutpaste_standard.
+# No augmentation (the default). Other presets: standard, cutpaste, cutpaste_standard, frozen.
 augment: null
