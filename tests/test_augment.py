@@ -536,12 +536,10 @@ def test_plan_draws_first_and_run_follows_it() -> None:
     pipeline = Compose([FrozenWindow(p=0.5), RandomFlip(p=0.5), RandomRotation(10.0, p=0.5)])
     plans = {pipeline.plan(np.random.default_rng(s)) for s in range(40)}
     assert len(plans) == 8  # each transform drawn on its own
-    # the same stream in one call or in two steps
-    a = pipeline(_moving_window(), np.random.default_rng(21))
+    # the plan is drawn first: the flags are the stream's first three uniforms
     rng = np.random.default_rng(21)
-    b = pipeline.run(_moving_window(), rng, pipeline.plan(rng))
-    for fa, fb in zip(a.frames, b.frames, strict=True):
-        np.testing.assert_array_equal(fa.points, fb.points)
+    u = np.random.default_rng(21).random(3)
+    assert pipeline.plan(rng) == tuple(bool(x < 0.5) for x in u)
     # an all-False plan is the compensated window itself; a wrong-sized plan is refused
     none = pipeline.run(_moving_window(), rng, (False, False, False))
     ref = compensate_window(_moving_window())
@@ -565,20 +563,41 @@ def test_draws_that_apply_nothing_use_the_cached_sample(quiet_root: Path, tmp_pa
     drawn = [any(frozen.plan(ds.generator(0, i))) for i in range(len(ds))]
     assert any(drawn) and not all(drawn)
     for i, applied in enumerate(drawn):
-        sample, base = ds[i], ref[i]
+        sample = ds[i]
         cached = ds._cache_path(ds.items[i])
         assert cached is not None and cached.exists() is not applied
         if applied:  # the frozen window: every cell static
             assert not (sample["motion"] == 1).any()
-        else:
-            for key in ("bev", "point_cells", "motion", "point_motion"):
-                np.testing.assert_array_equal(sample[key].numpy(), base[key].numpy())
-    # a frame filter may redraw: then every draw is made afresh and nothing is cached
-    filtered = _quiet_datamodule(quiet_root, frozen, cache=True, cache_dir=str(tmp_path / "f"))
+            continue
+        # what the augmentation would have made of the window, rasterised: the same sample
+        window = frozen.run(ds.index[ds.items[i]], np.random.default_rng(0), (False,))
+        enc = aug.encoder.encode_window(window, aug.label_map)
+        np.testing.assert_array_equal(sample["bev"].numpy(), enc.bev)
+        np.testing.assert_array_equal(sample["point_cells"].numpy(), enc.cells)
+        np.testing.assert_array_equal(sample["motion"].numpy(), enc.motion)
+        np.testing.assert_array_equal(sample["point_motion"].numpy(), enc.point_motion)
+        np.testing.assert_array_equal(sample["bev"].numpy(), ref[i]["bev"].numpy())
+    # where a frame filter could redraw, every draw is made afresh and nothing is cached
+    both = Compose([RandomFlip(p=0.5)], seed=4)
+    filtered = _quiet_datamodule(quiet_root, both, cache=True, cache_dir=str(tmp_path / "f"))
     filtered.setup("fit")
     fds = filtered.datasets["train"]
-    fds[0]
+    plans = [both.plan(fds.generator(0, i)) for i in range(len(fds))]
+    assert (False,) in plans
+    for i in range(len(fds)):
+        fds[i]
     assert not (tmp_path / "f").exists() or not any((tmp_path / "f").rglob("*.npz"))
+
+
+def test_frozen_windows_under_the_frame_filter_are_refused(quiet_root: Path) -> None:
+    from bevmtl.errors import ConfigError
+
+    frozen = Compose([FrozenWindow(p=0.2)])
+    with pytest.raises(ConfigError, match=r"FrozenWindow.*data\.min_moving_points=20"):
+        _quiet_datamodule(quiet_root, frozen)
+    # filtering the raw labels first, or no filter, is fine
+    _quiet_datamodule(quiet_root, frozen, filter_after_augment=False)
+    _quiet_datamodule(quiet_root, frozen, min_moving_points=0)
 
 
 def test_viz_renders_before_and_after(quiet_root: Path, tmp_path: Path) -> None:

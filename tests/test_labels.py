@@ -138,10 +138,12 @@ def test_as_static_by_hand() -> None:
     raw = np.array([252, 253, 254, 255, 256, 257, 258, 259, 251, 10, 40, 30, 9, 0], np.uint16)
     out = as_static(raw)
     assert out.dtype == np.uint16
-    np.testing.assert_array_equal(out, [10, 31, 30, 32, 20, 13, 18, 20, 9, 10, 40, 30, 9, 0])
+    np.testing.assert_array_equal(out, [10, 31, 30, 32, 16, 13, 18, 20, 9, 10, 40, 30, 9, 0])
     table = MotionLabelMap.default()
-    assert not (table.motion(as_static(np.arange(1 << 16, dtype=np.uint16))) == MOVING).any()
-    np.testing.assert_array_equal(raw[:3], [252, 253, 254])  # the input is not modified
+    every = np.arange(1 << 16, dtype=np.uint16)
+    assert not (table.motion(as_static(every)) == MOVING).any()
+    changed = np.flatnonzero(as_static(every) != every)
+    np.testing.assert_array_equal(changed, np.arange(251, 260))  # nothing else is touched
 
 
 def test_to_raw() -> None:

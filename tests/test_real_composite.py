@@ -384,7 +384,7 @@ def test_cli_runs_scores_a_sweep_and_the_report_adds_it(
             (run / "metrics.json").write_text(json.dumps({"best_model_score": 0.5}))
     assert main(["runs", str(root), str(sweep)]) == 0
     out = capsys.readouterr().out
-    assert f"| {sweep / '1'} | no best checkpoint (skipped) |" in out
+    assert f"| {sweep / '1'} | skipped: no best checkpoint |" in out
     record = json.loads((sweep / "0" / "real_composite.json").read_text())
     assert record["checkpoint"].endswith("best-epoch000.ckpt")
     # the figures are those of the predictions it wrote, inside the checkpoint's grid
@@ -399,6 +399,10 @@ def test_cli_runs_scores_a_sweep_and_the_report_adds_it(
     assert runs[0].metrics["best_model_score"] == 0.5
     assert runs[0].metrics["real/fp_per_scan"] == pytest.approx(expected["real/fp_per_scan"])
     assert runs[1].status == "failed" and "real/fp_per_scan" not in runs[1].metrics
+    # an unreadable record leaves the run's own metrics standing, without real-scan figures
+    (sweep / "0" / "real_composite.json").write_text("{not json")
+    broken = {r.job: r for r in collect(sweep)}[0]
+    assert broken.status == "ok" and broken.metrics == {"best_model_score": 0.5}
     # a folder that is neither a run nor a sweep is named
     with pytest.raises(SystemExit):
         main(["runs", str(root), str(tmp_path)])

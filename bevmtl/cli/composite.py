@@ -205,7 +205,15 @@ def real_metrics(
 
 
 def _best_checkpoint(run: Path) -> Path | None:
-    """The run's best checkpoint (``checkpoints/best*.ckpt``; the newest where several)."""
+    """The run's best checkpoint: the ``best_model_path`` its ``metrics.json`` records where
+    that file exists, else ``checkpoints/best*.ckpt`` (the newest where several)."""
+    try:
+        recorded = json.loads((run / "metrics.json").read_text(encoding="utf-8"))
+        best = Path(str(recorded["best_model_path"]))
+        if best.is_file():
+            return best
+    except (OSError, ValueError, TypeError, KeyError):
+        pass  # no record of it (a run still going, an older run): look for the file
     found = sorted((run / "checkpoints").glob("best*.ckpt"), key=lambda p: p.stat().st_mtime)
     return found[-1] if found else None
 
@@ -235,18 +243,22 @@ def _run_folders(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
 
 def score_runs(
     root: str | os.PathLike[str], runs: Sequence[str | os.PathLike[str]]
-) -> list[tuple[Path, dict[str, float] | None]]:
+) -> list[tuple[Path, dict[str, float] | str]]:
     """Predict and score the composite at ``root`` with each run's best checkpoint; write each
-    run's ``real_metrics`` to ``RUN/real_composite.json`` (atomically) and return them (None for
-    a run without a best checkpoint, which is skipped)."""
+    run's ``real_metrics`` to ``RUN/real_composite.json`` (atomically) and return them, or for a
+    run that could not be scored (no best checkpoint, a checkpoint that does not load) why."""
     read_composite_info(root)  # a missing or unbuilt composite fails before any model is loaded
-    done: list[tuple[Path, dict[str, float] | None]] = []
+    done: list[tuple[Path, dict[str, float] | str]] = []
     for run in _run_folders(runs):
         ckpt = _best_checkpoint(run)
         if ckpt is None:
-            done.append((run, None))
+            done.append((run, "no best checkpoint"))
             continue
-        scores = evaluate_on_composite(ckpt, root, run / "real_composite")
+        try:
+            scores = evaluate_on_composite(ckpt, root, run / "real_composite")
+        except BEVMTLError as err:  # one bad run does not stop the sweep's others
+            done.append((run, " ".join(str(err).split())))
+            continue
         metrics = real_metrics(root, scores)
         record = {**metrics, "checkpoint": str(ckpt), "composite": str(root)}
         atomic_write_text(run / REAL_METRICS, json.dumps(record, indent=2) + "\n")
@@ -287,8 +299,8 @@ def main(argv: list[str] | None = None) -> int:
         print("| run | walker IoU | walker recall | FP/scan in grid | FP/scan, no persons |")
         print("|---|---|---|---|---|")
         for run, m in score_runs(args.root, args.runs):
-            if m is None:
-                print(f"| {run} | no best checkpoint (skipped) | | | |", flush=True)
+            if isinstance(m, str):
+                print(f"| {run} | skipped: {m} | | | |", flush=True)
                 continue
             print(
                 f"| {run} | {_fmt(m['real/moving_iou'])} | {_fmt(m['real/recall'])} | "

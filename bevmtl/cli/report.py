@@ -34,6 +34,7 @@ import csv
 import difflib
 import io
 import json
+import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -46,6 +47,8 @@ from bevmtl.cli.common import cli_errors
 from bevmtl.cli.composite import REAL_METRICS
 from bevmtl.errors import BEVMTLError
 from bevmtl.fileio import atomic_write_text
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "GroupResult",
@@ -71,6 +74,7 @@ DEFAULT_METRICS: tuple[str, ...] = (
     "real/moving_iou",
     "real/recall",
     "real/fp_per_scan",
+    "real/static_fp_per_scan",
     "model/parameters",
     "time/fit_s",
 )
@@ -128,6 +132,23 @@ def _last_error(run: Path) -> str:
     return "no metrics.json (the run did not finish)"
 
 
+def _real_metrics(path: Path) -> dict[str, Any]:
+    """The ``real/...`` figures of a run's ``real_composite.json``; none (and a warning naming
+    the file) where it is missing, unreadable or not such a record: the run's own metrics stand
+    without them."""
+    if not path.exists():
+        return {}
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        log.warning("%s: unreadable, its real-scan figures are left out (%s)", path, err)
+        return {}
+    if not isinstance(record, dict):
+        log.warning("%s: not a JSON object, its real-scan figures are left out", path)
+        return {}
+    return {k: v for k, v in record.items() if k.startswith("real/")}
+
+
 def _read_run(run: Path) -> RunResult:
     hydra_dir = run / ".hydra"
     try:
@@ -148,13 +169,8 @@ def _read_run(run: Path) -> RunResult:
             result.status = "ok"
         except json.JSONDecodeError as err:
             result.error = f"{metrics_path}: not JSON ({err})"
-        real_path = run / REAL_METRICS
-        if result.status == "ok" and real_path.exists():
-            try:
-                real = json.loads(real_path.read_text())
-            except json.JSONDecodeError as err:
-                raise ValueError(f"{real_path}: not JSON ({err})") from err
-            result.metrics.update({k: v for k, v in real.items() if k.startswith("real/")})
+        if result.status == "ok":
+            result.metrics.update(_real_metrics(run / REAL_METRICS))
     else:
         result.error = _last_error(run)
     return result

@@ -138,7 +138,7 @@ def _augmented(cfg: DictConfig, datamodule: Any, dataset: Any, out: Path) -> lis
     if datamodule.augment is None:
         raise ValueError(
             "augmented=true needs an augmentation: choose one with augment=<name> "
-            "(conf/augment: standard, cutpaste, cutpaste_standard)"
+            "(conf/augment: standard, cutpaste, cutpaste_standard, frozen)"
         )
 
     def boxes(b: Boxes | None) -> dict[str, np.ndarray]:

@@ -5,11 +5,13 @@
 transform draws one change and applies it to every frame of the window, to the boxes and to the
 sensor origins alike, so motion stays motion. Every transform is a callable
 ``(window, rng) -> window`` that never modifies its input; the caller owns the random stream
-(``WindowDataset`` keeps one per data-loader worker, seeded from ``Compose.seed`` and the worker's
-torch seed), so the same seed gives the same output.
+(``WindowDataset`` seeds one per sample from ``Compose.seed``, the epoch and the sample's
+position, whatever the worker or rank that loads it), so the same seed gives the same output.
+``Compose`` draws which transforms apply first (``Compose.plan``), then their changes.
 
 Coordinates: LiDAR frame of scan t, x forward, y left, z up, metres; yaw in radians about z from
-the x axis. Padded past frames (sequence start) stay the same object as the scan they repeat.
+the x axis. Padded past frames (sequence start) stay the same object as the scan they repeat
+(``FrozenWindow``, which replaces every past scan by a fresh copy of scan t, excepted).
 
 ``CutPasteMotion`` is the paper's synthetic motion (LiMoSeg §3.2): in a window with no moving
 point, the points of static cars are copied, translated by a uniform random offset that grows
@@ -243,9 +245,15 @@ class FrozenWindow(WindowTransform):
     (``bevmtl.data.labels.as_static``: moving-person -> person, ...). Each copy differs from scan
     t as a second look at a static world does: it keeps each point with probability ``1 - r``
     (``r`` uniform in ``[0, max_dropout]``, drawn per copy), every point moves by Gaussian noise
-    of ``point_noise`` metres per axis (range noise), and the whole copy by one horizontal shift
-    of ``pose_noise`` metres per axis (the pose error of SLAM poses, 1-3 cm a scan). Boxes stay,
-    marked not moving; the copies' sensor origins are scan t's.
+    of ``point_noise`` metres per axis (isotropic, of the order of the sensor's range noise),
+    and the whole copy by one horizontal shift of ``pose_noise`` metres per axis (the pose error
+    of SLAM poses, 1-3 cm a scan). Boxes stay, marked not moving; the copies' sensor origins are
+    scan t's, and every pose the identity (the window is in frame t).
+
+    The copies share scan t's viewpoint: they show a static world as an ego car standing still
+    sees it, not the occlusion changes of one driving past. Only the default motion rule is
+    undone: raw ids 251..259 become static; a ``learning_map`` that calls other ids moving keeps
+    them moving.
 
     Args:
         p: probability of freezing a window.
@@ -294,7 +302,8 @@ class FrozenWindow(WindowTransform):
         if boxes is not None:
             boxes = replace(boxes, moving=np.zeros(len(boxes), dtype=bool))
         origins = np.repeat(window.sensor_origins()[:1], window.num_frames, axis=0)
-        return replace(window, frames=tuple(frames), boxes=boxes, origins=origins)
+        poses = np.tile(np.eye(4), (window.num_frames, 1, 1))
+        return replace(window, frames=tuple(frames), boxes=boxes, origins=origins, poses=poses)
 
 
 class _Occupancy:
@@ -602,7 +611,7 @@ class Compose:
         transforms: the transforms, as a list or as a name -> transform mapping (applied in its
             order; a ``None`` entry is skipped, so ``data.augment.transforms.flip=null``
             switches one off from the command line).
-        seed: base of the random streams ``WindowDataset`` derives for its workers.
+        seed: base of the per-sample random streams ``WindowDataset`` derives.
     """
 
     def __init__(
@@ -634,7 +643,9 @@ class Compose:
         """Motion-compensate ``window``, then apply the transforms that ``plan`` (from
         ``plan(rng)``) selects, with their own draws from ``rng``."""
         if len(plan) != len(self.transforms):
-            raise ValueError(f"a plan of {len(plan)} flags for {len(self.transforms)} transforms")
+            raise ValueError(
+                f"Compose.run: a plan of {len(plan)} flags for {len(self.transforms)} transforms"
+            )
         window = compensate_window(window)
         for t, chosen in zip(self.transforms, plan, strict=True):
             if chosen:
@@ -645,5 +656,10 @@ class Compose:
         return f"Compose({self.transforms!r}, seed={self.seed})"
 
     def describe(self) -> dict[str, Any]:
-        """A stable description (for cache fingerprints): the transforms' reprs and the seed."""
-        return {"transforms": [repr(t) for t in self.transforms], "seed": self.seed}
+        """A stable description (for cache fingerprints): the transforms' reprs, the seed and
+        the order of the draws (every transform's probability draw first, since 2026-12-17)."""
+        return {
+            "transforms": [repr(t) for t in self.transforms],
+            "seed": self.seed,
+            "draws": "plan",
+        }

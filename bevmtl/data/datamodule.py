@@ -44,7 +44,7 @@ import pytorch_lightning as pl
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from bevmtl.data.augment import Compose, moving_points
+from bevmtl.data.augment import Compose, FrozenWindow, moving_points
 from bevmtl.data.bev import DEFAULT_CHANNELS, BEVEncoder, LabelRule
 from bevmtl.data.boxes import Boxes
 from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
@@ -524,6 +524,16 @@ class BEVDataModule(pl.LightningDataModule):
             raise ValueError(f"data.augment_splits: {sorted(unknown)} not among train, val, test")
         self.augment_splits = tuple(augment_splits)
         self.filter_after_augment = filter_after_augment
+        frozen = isinstance(augment, Compose) and any(
+            isinstance(t, FrozenWindow) for t in augment.transforms
+        )
+        if frozen and self._filters_augmented():
+            raise ConfigError(
+                "data.augment: FrozenWindow makes windows without moving points, which the frame "
+                f"filter after augmentation (data.min_moving_points={min_moving_points}) drops "
+                "or redraws; set data.min_moving_points=0, or data.filter_after_augment=false "
+                "to filter the raw labels first"
+            )
         #: ``(kept, total)`` training windows of the frame filter, once ``setup("fit")`` ran
         self.train_windows: tuple[int, int] | None = None
         self._augmented_frequencies: list[float] | None = None
@@ -781,7 +791,8 @@ class BEVDataModule(pl.LightningDataModule):
         """``[f_static, f_moving]`` of the (filtered) training split's BEV cell labels.
 
         With the frame filter after augmentation, counted on the augmented windows it kept;
-        otherwise on the raw labels of the kept windows.
+        otherwise on the raw labels of the kept windows, so motion that an augmentation adds
+        (cut-and-paste) or removes (frozen windows) does not move them.
         """
         if self._frequencies is not None:
             return self._frequencies

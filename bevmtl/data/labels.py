@@ -56,6 +56,7 @@ SEMANTIC: dict[str, int] = {
     "person": 30,
     "bicyclist": 31,
     "motorcyclist": 32,
+    "on-rails": 16,
     "road": 40,
     "parking": 44,
     "sidewalk": 48,
@@ -80,16 +81,15 @@ SEMANTIC: dict[str, int] = {
 }
 
 
-#: Raw moving id -> the raw id of the same class standing still (moving-on-rails, which has no
-#: static class among ``SEMANTIC``, becomes other-vehicle; 251, moving of unknown class, becomes
-#: 9, static of unknown class).
+#: Raw moving id -> the raw id of the same class standing still (251, moving of unknown class,
+#: becomes 9, static of unknown class).
 STATIC_OF_MOVING: dict[int, int] = {
     RAW_MOVING: RAW_STATIC,
     252: SEMANTIC["car"],
     253: SEMANTIC["bicyclist"],
     254: SEMANTIC["person"],
     255: SEMANTIC["motorcyclist"],
-    256: SEMANTIC["other-vehicle"],
+    256: SEMANTIC["on-rails"],
     257: SEMANTIC["bus"],
     258: SEMANTIC["truck"],
     259: SEMANTIC["other-vehicle"],
