@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import os
 import re
+import subprocess
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -469,7 +471,7 @@ def group_case(request: pytest.FixtureRequest) -> tuple[str, tuple[str, ...]]:
     return primary, overrides
 
 
-# ----------------------------------------------------------------------------- CLI subprocesses
+# ----------------------------------------------------------------------------- CLI processes
 
 
 def cli_env(**extra: str) -> dict[str, str]:
@@ -477,6 +479,97 @@ def cli_env(**extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if k not in ("HYDRA_FULL_ERROR", "BEVMTL_TRACEBACK")}
     env.update(extra)
     return env
+
+
+#: Imported once by the process that CLI runs are forked from (``cli_process``): a ``python -m``
+#: of a bevmtl CLI spends 4-5 s of CPU importing these before it reads an argument. Lightning
+#: is left out, and so is every module that imports it: at import it gives its loggers a
+#: stderr handler of their own unless logging is configured already, so when a CLI imports it
+#: (before or after Hydra set up logging) decides what it prints.
+CLI_PRELOAD = (
+    "pytest",
+    "torch",
+    "torchmetrics",
+    "hydra",
+    "omegaconf",
+    "bevmtl.models",
+    "bevmtl.tasks",
+    "bevmtl.checkpoint",
+    "bevmtl.cli.common",
+)
+
+
+def _cli_child(
+    cmd: str, args: list[str], cwd: str, env: dict[str, str], out: str, err: str
+) -> None:
+    """In a process forked from the preloaded server: ``python -m bevmtl.cli.<cmd> <args>`` in
+    ``cwd`` with exactly ``env``, its stdout and stderr into the files ``out`` and ``err``; the
+    exit status is the module's (``SystemExit``), 1 with a traceback for an uncaught error."""
+    import runpy
+    import sys
+
+    os.chdir(cwd)
+    os.environ.clear()
+    os.environ.update(env)
+    for fd, path in ((1, out), (2, err)):
+        target = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(target, fd)
+        os.close(target)
+    module = f"bevmtl.cli.{cmd}"
+    sys.modules.pop(module, None)  # as under ``python -m``, the module runs fresh as __main__
+    sys.argv = ["-m", *args]
+    runpy.run_module(module, run_name="__main__", alter_sys=True)
+
+
+@dataclass
+class CLIProcess:
+    """Run a bevmtl CLI as its own process, as ``python -m bevmtl.cli.<cmd>`` would: its own
+    working directory, environment, exit status, stdout and stderr. Where the platform can
+    (``forkserver``), the process is forked from a server that has imported ``CLI_PRELOAD``,
+    which saves each run the imports; else it is a plain subprocess."""
+
+    scratch: Path
+
+    def __post_init__(self) -> None:
+        import multiprocessing
+
+        self._ctx = None
+        if "forkserver" in multiprocessing.get_all_start_methods():
+            self._ctx = multiprocessing.get_context("forkserver")
+            self._ctx.set_forkserver_preload(list(CLI_PRELOAD))
+        self._runs = 0
+
+    def __call__(
+        self, cmd: str, args: Sequence[str], cwd: Path, env: dict[str, str], timeout: float = 300
+    ) -> subprocess.CompletedProcess[str]:
+        argv = [sys.executable, "-m", f"bevmtl.cli.{cmd}", *args]
+        if self._ctx is None:
+            return subprocess.run(
+                argv, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+            )
+        self._runs += 1
+        out, err = (self.scratch / f"{self._runs}.{name}" for name in ("stdout", "stderr"))
+        proc = self._ctx.Process(
+            target=_cli_child, args=(cmd, list(args), str(cwd), dict(env), str(out), str(err))
+        )
+        proc.start()
+        proc.join(timeout)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+            raise subprocess.TimeoutExpired(argv, timeout)
+        code = proc.exitcode
+        assert code is not None
+        stdout, stderr = (
+            p.read_text("utf-8", errors="replace") if p.exists() else "" for p in (out, err)
+        )
+        return subprocess.CompletedProcess(argv, code, stdout, stderr)
+
+
+@pytest.fixture(scope="session")
+def cli_process(tmp_path_factory: pytest.TempPathFactory) -> CLIProcess:
+    """``CLIProcess``: bevmtl CLIs as processes of their own, without the import time of each."""
+    return CLIProcess(tmp_path_factory.mktemp("cli_process"))
 
 
 def merge_overrides(base: Sequence[str], *extra: str) -> list[str]:

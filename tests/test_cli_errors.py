@@ -8,8 +8,9 @@ manifest, no temporary ``.*.tmp`` files, no checkpoint.
 
 The catalogue is a table: each ``case_*`` function builds one bad input under its test's
 ``tmp_path`` and returns a :class:`Case` (the command, its arguments, what the error line must
-name, what must not exist afterwards); :func:`test_cli_error` runs it as one subprocess
-(``python -m bevmtl.cli.<command>``, ``cwd=tmp_path``). Checkpoint cases start from one real
+name, what must not exist afterwards); :func:`test_cli_error` runs it as one process of its own
+(``python -m bevmtl.cli.<command>``, ``cwd=tmp_path``; ``cli_process`` in conftest.py forks it
+from a server that has imported torch and Hydra once). Checkpoint cases start from one real
 Lightning checkpoint trained once per session (``tiny_lightning_ckpt`` in conftest.py); the
 security cases are copies of it whose stored model config names a callable that would write a
 file if it were built. :func:`test_python_api_refuses_bad_checkpoints` hands the same files to
@@ -24,7 +25,6 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -36,6 +36,7 @@ import pytest
 import torch
 from conftest import (
     TINY_CLI_TRAIN,
+    CLIProcess,
     cli_data_args,
     cli_env,
     merge_overrides,
@@ -49,19 +50,17 @@ from bevmtl.data.semantickitti import KITTI_TR_SEQ00, write_calib, write_label
 
 
 def run_cli(
-    cmd: str, args: list[str], cwd: Path, env: dict[str, str] | None = None, timeout: float = 300
+    cli_process: CLIProcess,
+    cmd: str,
+    args: list[str],
+    cwd: Path,
+    env: dict[str, str] | None = None,
+    timeout: float = 300,
 ) -> subprocess.CompletedProcess[str]:
-    """``python -m bevmtl.cli.<cmd> <args>`` in ``cwd``."""
+    """``python -m bevmtl.cli.<cmd> <args>`` in ``cwd``, as a process of its own."""
     # a download (torch.hub) lands in cwd, never in the user's ~/.cache/torch
     env = {"TORCH_HOME": str(cwd / "torch_home"), **(env or {})}
-    return subprocess.run(
-        [sys.executable, "-m", f"bevmtl.cli.{cmd}", *args],
-        cwd=cwd,
-        env=cli_env(**env),
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-    )
+    return cli_process(cmd, args, cwd, cli_env(**env), timeout=timeout)
 
 
 # ----------------------------------------------------------------------------- the table
@@ -917,13 +916,15 @@ def _report(proc: subprocess.CompletedProcess[str]) -> str:
     return f"exit code {proc.returncode}; stderr (last 3000 characters):\n{proc.stderr[-3000:]}"
 
 
-@pytest.mark.slow  # about 4 min on 2 cores: a subprocess (torch + Lightning import) per case
+@pytest.mark.slow  # a process per case (Lightning and the CLI imported in each)
 @pytest.mark.parametrize("case_id", list(CASES))
-def test_cli_error(case_id: str, tmp_path: Path, tiny_lightning_ckpt: Path) -> None:
+def test_cli_error(
+    case_id: str, tmp_path: Path, tiny_lightning_ckpt: Path, cli_process: CLIProcess
+) -> None:
     """One catalogue case: one line on stderr, exit 2, the input named, nothing left behind."""
     c = CASES[case_id](Ctx(tmp_path, tiny_lightning_ckpt))
     try:
-        proc = run_cli(c.cmd, c.args, tmp_path, c.env)
+        proc = run_cli(cli_process, c.cmd, c.args, tmp_path, c.env)
     finally:
         if c.cleanup is not None:
             c.cleanup()
@@ -954,12 +955,14 @@ def test_catalogue_size() -> None:
 
 
 @pytest.mark.parametrize("cmd", ["eval", "infer"])
-def test_traceback_env_shows_the_traceback(cmd: str, tmp_path: Path) -> None:
+def test_traceback_env_shows_the_traceback(
+    cmd: str, tmp_path: Path, cli_process: CLIProcess
+) -> None:
     """``BEVMTL_TRACEBACK=1``: the same error with its traceback (for debugging)."""
     root = data_root(tmp_path)
     missing = tmp_path / "missing.ckpt"
     args = eval_args(root, missing) if cmd == "eval" else infer_args(root, missing)
-    proc = run_cli(cmd, args, tmp_path, {"BEVMTL_TRACEBACK": "1"})
+    proc = run_cli(cli_process, cmd, args, tmp_path, {"BEVMTL_TRACEBACK": "1"})
     assert proc.returncode != 0
     assert "Traceback" in proc.stderr, _report(proc)
     assert "CheckpointError" in proc.stderr and "missing.ckpt" in proc.stderr
