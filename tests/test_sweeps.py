@@ -342,6 +342,16 @@ def test_aggregate_single_ok_run_and_remaining_keys(tmp_path: Path) -> None:
     assert len(both) == 1 and both[0].difference == {} and len(both[0].runs) == 3
 
 
+def test_aggregate_spread_has_the_means_decimals(tmp_path: Path) -> None:
+    from bevmtl.cli.report import aggregate, collect, format_group_markdown
+
+    # false positives per scan (counts above 1000) print whole, spread included: 1186 ± 27
+    for job, (seed, fp) in enumerate([(0, 1165.0), (1, 1207.0), (2, 1186.0)]):
+        _fake_run(tmp_path, job, {"seed": seed, "label": "row"}, {"real/fp_per_scan": fp})
+    md = format_group_markdown(aggregate(collect(tmp_path), ["seed"])).splitlines()
+    assert md[2] == "| row | 3 / 3 |  | 1186 ± 21 |"  # std of (-21, 21, 0): sqrt(882 / 2)
+
+
 def test_aggregate_csv_columns(tmp_path: Path) -> None:
     from bevmtl.cli.report import aggregate, collect, format_group_csv
 

@@ -211,11 +211,16 @@ def _metric_names(runs: Sequence[RunResult], wanted: Sequence[str] | None) -> li
     return [m for m in DEFAULT_METRICS if m in present]
 
 
-def _fmt(value: Any) -> str:
+def _decimals(value: float) -> int:
+    """Decimals a metric is printed with: four below 1000 (IoUs, losses), none above (counts)."""
+    return 4 if abs(value) < 1000 else 0
+
+
+def _fmt(value: Any, decimals: int | None = None) -> str:
     if isinstance(value, float):
         if math.isnan(value):
             return "nan"
-        return f"{value:.4f}" if abs(value) < 1000 else f"{value:.0f}"
+        return f"{value:.{_decimals(value) if decimals is None else decimals}f}"
     return "" if value is None else str(value)
 
 
@@ -395,7 +400,9 @@ def _fmt_stats(stats: MetricStats) -> str:
         return ""
     if stats.std is None:
         return _fmt(stats.mean)
-    return f"{_fmt(stats.mean)} ± {_fmt(stats.std)}"
+    # the spread to the mean's decimals: "1186 ± 27", not "1186 ± 27.2450"
+    places = _decimals(stats.mean) if isinstance(stats.mean, float) else None
+    return f"{_fmt(stats.mean)} ± {_fmt(stats.std, places)}"
 
 
 def format_group_markdown(
