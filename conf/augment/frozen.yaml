@@ -2,7 +2,7 @@
 # Frozen windows (bevmtl.data.augment.FrozenWindow): with probability p, the past scans of a
 # training window become resampled copies of scan t (dropout, range noise, a pose error of a few
 # centimetres) and every label static, so that what an object looks like is never evidence of
-# motion on its own.
+# motion on its own. Opt-in: with the main job it lowered every figure (README, Augmentations).
 #   bevmtl-train experiment=quickstart augment=frozen data.augment.transforms.frozen.p=0.2
 augment:
   _target_: bevmtl.data.augment.Compose
