@@ -209,6 +209,20 @@ def _predict(root: Path, preds: Path, rule: Any) -> None:
             write_predictions(path, rule(sem, seq.scan(i)))
 
 
+def _persons_and_background(count: int, x_min: float, x_max: float) -> Any:
+    """A prediction rule: every person point moving, plus the first ``count`` background points
+    per scan with x in (``x_min``, ``x_max``) m, |y| < 9 m and z in (-2.5, 1.0) m (LiDAR frame)."""
+
+    def rule(sem: npt.NDArray[np.uint16], points: npt.NDArray[np.float32]) -> Any:
+        moving = sem == PERSON
+        pick = (sem == BACKGROUND_SEMANTIC) & (points[:, 0] > x_min) & (points[:, 0] < x_max)
+        pick &= (np.abs(points[:, 1]) < 9) & (points[:, 2] > -2.5) & (points[:, 2] < 1.0)
+        moving[np.flatnonzero(pick)[:count]] = True
+        return moving
+
+    return rule
+
+
 def test_score_predictions(composite: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
     root, info = composite
     grid = BEVGrid()
@@ -282,14 +296,7 @@ def test_cli_score_counts_false_positives_inside_the_chosen_grid(
 
     root, _ = composite
 
-    def far(sem: npt.NDArray[np.uint16], points: npt.NDArray[np.float32]) -> Any:
-        moving = sem == PERSON
-        pick = (sem == BACKGROUND_SEMANTIC) & (points[:, 0] > 27) & (points[:, 0] < 47)
-        pick &= (np.abs(points[:, 1]) < 9) & (points[:, 2] > -2.5) & (points[:, 2] < 1.0)
-        moving[np.flatnonzero(pick)[:5]] = True
-        return moving
-
-    _predict(root, tmp_path / "preds", far)
+    _predict(root, tmp_path / "preds", _persons_and_background(5, 27.0, 47.0))
     assert main(["score", str(root), str(tmp_path / "preds"), "--grid", "paper"]) == 0
     paper = capsys.readouterr().out
     assert main(["score", str(root), str(tmp_path / "preds"), "--grid", "near"]) == 0
@@ -339,14 +346,7 @@ def test_real_metrics_by_hand(composite: tuple[Path, dict[str, Any]], tmp_path: 
 
     root, info = composite
 
-    def three(sem: npt.NDArray[np.uint16], points: npt.NDArray[np.float32]) -> Any:
-        moving = sem == PERSON
-        pick = (sem == BACKGROUND_SEMANTIC) & (points[:, 0] > 5) & (points[:, 0] < 40)
-        pick &= (np.abs(points[:, 1]) < 9) & (points[:, 2] > -2.5) & (points[:, 2] < 1.0)
-        moving[np.flatnonzero(pick)[:3]] = True
-        return moving
-
-    _predict(root, tmp_path / "preds", three)
+    _predict(root, tmp_path / "preds", _persons_and_background(3, 5.0, 40.0))
     m = real_metrics(root, score_predictions(root, tmp_path / "preds", BEVGrid()))
     walkers = sum(s["moving_points"] for r in _records(info, True) for s in r["scans"])
     assert walkers > 0
