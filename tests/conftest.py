@@ -10,7 +10,7 @@ import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -49,6 +49,19 @@ def require_shared_data() -> Path:
 def shared_data() -> Path:
     """The shared real-data folder (KITTI seq 00 scans, mmdet3d SemanticKITTI sample)."""
     return require_shared_data()
+
+
+@pytest.fixture(scope="session")
+def composite(
+    shared_data: Path, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[Path, dict[str, Any]]:
+    """A real-scan composite (``build_real_composite``) of 2 sequences with walking persons and
+    their 2 twins without (seed 5), built once: its root and ``composite.json``."""
+    from bevmtl.data.real_composite import build_real_composite
+
+    root = tmp_path_factory.mktemp("composite") / "real_composite"
+    info = build_real_composite(root, shared_data, seed=5, num_sequences=2)
+    return root, info
 
 
 def lidar_pose(i: int) -> npt.NDArray[np.float64]:

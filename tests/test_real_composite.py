@@ -33,17 +33,8 @@ from bevmtl.geometry import BEVGrid
 
 pytestmark = pytest.mark.realdata
 
+#: sequences with persons in the ``composite`` fixture (conftest), each with its twin
 NUM_SEQUENCES = 2
-
-
-@pytest.fixture(scope="module")
-def composite(
-    shared_data: Path, tmp_path_factory: pytest.TempPathFactory
-) -> tuple[Path, dict[str, Any]]:
-    """A composite of 2 sequences with persons and their 2 twins (seed 5), built once."""
-    root = tmp_path_factory.mktemp("composite") / "real_composite"
-    info = build_real_composite(root, shared_data, seed=5, num_sequences=NUM_SEQUENCES)
-    return root, info
 
 
 def _records(info: dict[str, Any], movers: bool) -> list[dict[str, Any]]:

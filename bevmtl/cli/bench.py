@@ -71,6 +71,7 @@ from bevmtl.data.bev import BEVEncoder  # noqa: E402
 from bevmtl.data.labels import MotionLabelMap  # noqa: E402
 from bevmtl.data.motion import compensate_window  # noqa: E402
 from bevmtl.data.semantickitti import SemanticKITTISequence, load_window  # noqa: E402
+from bevmtl.data.visibility import RangeImage  # noqa: E402
 from bevmtl.timing import time_call  # noqa: E402
 
 
@@ -125,6 +126,18 @@ def bench_preprocessing(seq: SemanticKITTISequence, t: int, num_frames: int, rep
     _row(
         "WINDOW into a reused buffer (out=)",
         time_call(lambda: enc.encode_window(window, out=out), repeat),
+    )
+    # the free-space channel compares scans: one range image per past scan, one query of t's
+    # in-grid points against each
+    _row(
+        "range image of one scan (free_space)",
+        time_call(lambda: RangeImage.from_points(frame.points), repeat),
+    )
+    free = BEVEncoder(channels=(*enc.channels, "free_space"))
+    _row(
+        "WINDOW + free_space channel",
+        time_call(lambda: free.encode_window(window), repeat),
+        f"{num_frames - 1} range images",
     )
 
 

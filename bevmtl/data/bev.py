@@ -17,6 +17,14 @@ Channels (each normalised to [0, 1], always finite; empty cells are 0):
   point of that semantic group, moving or not (``SEMANTIC_GROUPS``), from the scan's own labels:
   the paper's "single encoder with semantics" ablation. These are oracle inputs (a deployed
   model would take them from a semantic segmentation network) and need labelled scans.
+* ``free_space``: the share of scan t's points in the cell that lie where this frame's scan saw
+  through, i.e. its laser went on past them (``bevmtl.data.visibility``): space that was empty
+  at that scan and is occupied now. In frame t's own slot, the share that lie in space any past
+  frame saw through. It needs the whole window (``encode_window``): ``encode`` of a single scan
+  leaves it 0, and so does a past slot that repeats scan t itself (a sequence's first scan).
+  Unlike the other channels it compares two scans, so it tells a mover's new position (seen
+  empty before) from a wall or pole seen from a new angle (new cells in the raster, but hidden
+  before, not seen empty).
 
 Cell labels (``(H, W) uint8``): 0 static, 1 moving, 255 ignore = no labelled point in the cell
 (empty, or only unlabeled/outlier points). ``label_rule="any"`` marks a cell moving if any of its
@@ -41,6 +49,7 @@ import numpy.typing as npt
 from bevmtl.data.labels import IGNORE, MOVING, STATIC, MotionLabelMap
 from bevmtl.data.motion import relative_transform
 from bevmtl.data.semantickitti import DataError, Window
+from bevmtl.data.visibility import RangeImage
 from bevmtl.errors import ConfigError
 from bevmtl.geometry import BEVGrid
 
@@ -70,6 +79,7 @@ CHANNELS: tuple[str, ...] = (
     "min_height",
     "occupancy",
     *SEMANTIC_GROUPS,
+    "free_space",
 )
 
 
@@ -299,6 +309,7 @@ class BEVEncoder:
             elif name in _GROUP_TABLES:
                 assert semantic is not None
                 row[idx[_GROUP_TABLES[name][semantic[sel]]]] = 1.0
+            # "free_space" compares scans: encode_window fills it (zeros here)
         return EncodedScan(out, sel, idx, len(pts), dropped)
 
     # ------------------------------------------------------------------ labels -> cells
@@ -370,6 +381,8 @@ class BEVEncoder:
             scans[key] = self._rasterise(frame.points, rel, bev[k], frame.semantic)
             first[key] = k
         current = scans[id(window.frames[0])]
+        if "free_space" in self.channels:
+            self._free_space(window, current, compensate, bev)
         motion = point_motion = None
         sem = window.frames[0].semantic
         if sem is not None:
@@ -378,6 +391,50 @@ class BEVEncoder:
         return EncodedWindow(
             bev, motion, current.cells, point_motion, window.padded, current.dropped
         )
+
+    def _free_space(
+        self,
+        window: Window,
+        current: EncodedScan,
+        compensate: bool,
+        bev: npt.NDArray[np.float32],
+    ) -> None:
+        """Fill the ``free_space`` channel of ``bev (T, C, H, W)``: per past frame k, the share
+        of frame t's in-grid points (``current``) in each cell that lie where scan k saw through;
+        frame t's slot gets the share seen through by any past frame.
+
+        Everything happens in the frame of scan t's points: scan k's points and sensor position
+        (``Window.sensor_origins``) go there with ``inv(T_t) . T_k`` (identity without
+        compensation, as for the raster), and its range image is binned about frame t's axes.
+        A raw window and the same window after ``compensate_window`` (as the augmentation
+        pipeline hands it over) therefore give the same channel: bins about each scan's own
+        axes would differ by the few degrees the car turned between the scans."""
+        c = self.channels.index("free_space")
+        n_cells = self.grid.num_cells
+        count = np.bincount(current.cell, minlength=n_cells)
+        occupied = np.flatnonzero(count)
+        xyz_t = window.frames[0].points[current.sel, :3]
+        origins = window.sensor_origins()
+        pose_t = window.poses[0]
+        seen: dict[int, npt.NDArray[np.bool_]] = {id(window.frames[0]): np.zeros(len(xyz_t), bool)}
+        any_free = np.zeros(len(xyz_t), dtype=bool)
+        for k in range(1, window.num_frames):
+            frame = window.frames[k]
+            if id(frame) not in seen:
+                origin = origins[k]
+                rel = relative_transform(window.poses[k], pose_t) if compensate else None
+                if rel is not None and np.allclose(rel, np.eye(4), rtol=0.0, atol=1e-12):
+                    rel = None
+                if rel is not None:
+                    origin = rel[:3, :3] @ origin + rel[:3, 3]
+                image = RangeImage.from_points(frame.points, origin, transform=rel)
+                seen[id(frame)] = image.free(xyz_t)
+            free = seen[id(frame)]
+            any_free |= free
+            share = np.bincount(current.cell[free], minlength=n_cells)[occupied] / count[occupied]
+            bev[k, c].reshape(n_cells)[occupied] = share
+        share = np.bincount(current.cell[any_free], minlength=n_cells)[occupied] / count[occupied]
+        bev[0, c].reshape(n_cells)[occupied] = share
 
 
 def _zeroed(out: npt.NDArray[np.float32] | None, shape: tuple[int, ...]) -> npt.NDArray[np.float32]:

@@ -60,6 +60,7 @@ from bevmtl.data.semantickitti import (
     read_label,
     window_positions,
 )
+from bevmtl.data.visibility import free_space_fingerprint
 from bevmtl.fileio import atomic_path, atomic_write_text
 from bevmtl.geometry import BEVGrid
 
@@ -762,9 +763,13 @@ class BEVDataModule(pl.LightningDataModule):
     ) -> WindowDataset:
         cache = None
         if self.cache:
+            # the free-space test's constants only where the channel is used, so that every
+            # other cache keeps its name
+            free = [free_space_fingerprint()] if "free_space" in self.encoder.channels else []
             fp = _fingerprint(
                 self.grid.to_dict(),
                 list(self.encoder.channels),
+                *free,
                 self.encoder.label_rule,
                 self.num_frames,
                 self.poses_file,

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from bevmtl.data.bev import BEVEncoder
+from bevmtl.data.visibility import free_space_fingerprint
 from bevmtl.errors import BEVMTLError
 from bevmtl.export.graph import GraphIO, TensorSpec
 from bevmtl.fileio import atomic_write_text
@@ -92,6 +93,13 @@ def channel_normalisation(encoder: BEVEncoder) -> list[dict[str, Any]]:
             "density_norm": encoder.density_norm,
         },
         "occupancy": {"formula": "1 where the cell has a point"},
+        "free_space": {
+            "formula": "share of frame t's points in the cell that lie where this frame's scan "
+            "saw through (its nearest return about their direction, 3 x 3 bins, is further than "
+            "margin + margin_per_metre * range beyond them); frame t's slot: seen through by any "
+            "past frame",
+            **free_space_fingerprint(),
+        },
     }
     return [{"name": c, **table[c], "range": [0.0, 1.0], "empty": 0.0} for c in encoder.channels]
 
