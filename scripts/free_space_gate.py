@@ -1,0 +1,166 @@
+"""What a hard free-space gate would do to a motion model: an analysis, not a product feature.
+
+For every window of the sequences given, the checkpoint's moving mask is split into connected
+components (8-neighbour, frame t's grid) and a component is kept only where free-space evidence
+(``bevmtl.data.visibility``) reaches ``tau``. With window ``k = 0`` the evidence is the share of
+"seen through" points among all the component's points; with ``k >= 1`` it is the largest such
+share, over the component's cells, in a ``k x k`` window about the cell (which also reaches
+evidence just outside the mask). Seen-through points are
+
+* one-way: scan t's points lying where scan t-1 or t-2 saw through (what ``free_space`` holds);
+* two-way: plus the past scans' points (compensated into frame t) lying where scan t sees
+  through: space an object left, which a receding object shows and the one-way test cannot.
+
+It prints, per evidence kind, window and threshold, the moving IoU, recall and false positives
+per scan. ``--points`` scores points as ``bevmtl-composite score`` does (every labelled point of
+frame t; points outside the grid are predicted static; IoU over the ``--movers`` sequences,
+false positives over all scans); otherwise BEV cells as the validation ``bev_iou`` does.
+
+    .venv/bin/python scripts/free_space_gate.py CKPT data/synthetic 16,17,18,19
+    .venv/bin/python scripts/free_space_gate.py CKPT data/real_composite 00,01,02,03,04,05,06,07 \\
+        --points --movers 00,01,02,03
+
+Needs scipy (connected components).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from bevmtl.checkpoint import grid_from_config, load_model
+from bevmtl.data.bev import BEVEncoder
+from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
+from bevmtl.data.motion import compensate, relative_transform
+from bevmtl.data.semantickitti import SemanticKITTISequence, Window, load_window
+from bevmtl.data.visibility import RangeImage
+from bevmtl.geometry import BEVGrid
+
+
+def evidence_counts(
+    window: Window, grid: BEVGrid, cells: np.ndarray
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per cell of frame t's grid (flat, ``(H * W,)``): (seen-through points, points), one-way
+    and two-way. ``cells (N_t,)`` is frame t's flat cell per point (-1 outside)."""
+    n = grid.num_cells
+    inside = cells >= 0
+    xyz_t = window.frames[0].points[inside]
+    points_t = np.bincount(cells[inside], minlength=n).astype(np.float64)
+    free_t = np.zeros(len(xyz_t), dtype=bool)
+    left = np.zeros(n)
+    points_k = np.zeros(n)
+    image_t = RangeImage.from_points(window.frames[0].points)
+    for k in range(1, window.num_frames):
+        if window.padded[k]:
+            continue
+        rel = relative_transform(window.poses[k], window.poses[0])
+        past = RangeImage.from_points(window.frames[k].points, rel[:3, 3], transform=rel)
+        free_t |= past.free(xyz_t)
+        moved = compensate(window.frames[k].points, window.poses[k], window.poses[0])
+        ck = grid.linear_index(moved)
+        ok = ck >= 0
+        vacated = image_t.free(moved[ok])
+        left += np.bincount(ck[ok][vacated], minlength=n)
+        points_k += np.bincount(ck[ok], minlength=n)
+    seen_t = np.bincount(cells[inside][free_t], minlength=n).astype(np.float64)
+    return {"one-way": (seen_t, points_t), "two-way": (seen_t + left, points_t + points_k)}
+
+
+def component_evidence(
+    moving: np.ndarray, seen: np.ndarray, points: np.ndarray, k: int
+) -> np.ndarray:
+    """``(H, W)`` evidence of the component each cell of ``moving (H, W) bool`` belongs to (0
+    outside the mask), from per-cell counts ``seen`` and ``points`` (flat ``(H * W,)``) and the
+    window ``k`` (0: the whole component)."""
+    labels, count = ndimage.label(moving, structure=np.ones((3, 3)))
+    if count == 0:
+        return np.zeros(moving.shape)
+    flat = labels.reshape(-1)
+    best = np.zeros(count + 1)
+    if k == 0:  # the whole component's share
+        num = np.bincount(flat, weights=seen, minlength=count + 1)
+        den = np.bincount(flat, weights=points, minlength=count + 1)
+        best[1:] = (num / np.maximum(den, 1e-9))[1:]
+        return best[labels]
+    num = ndimage.uniform_filter(seen.reshape(moving.shape), k, mode="constant")
+    den = ndimage.uniform_filter(points.reshape(moving.shape), k, mode="constant")
+    share = num / np.maximum(den, 1e-9)
+    best[1:] = ndimage.maximum(share, labels, index=np.arange(1, count + 1))
+    return best[labels]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("ckpt", type=Path)
+    p.add_argument("root", type=Path, help="dataset root holding sequences/NN")
+    p.add_argument("sequences", help="comma-separated sequence names")
+    p.add_argument("--points", action="store_true", help="score points, not BEV cells")
+    p.add_argument("--movers", default="", help="with --points: the sequences the IoU is over")
+    p.add_argument("--windows", default="0,15", help="evidence windows k (cells; 0: component)")
+    p.add_argument("--taus", default="0.01,0.02,0.03,0.05", help="thresholds")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    model, cfg = load_model(args.ckpt)
+    model.eval()
+    grid = grid_from_config(cfg, str(args.ckpt))
+    data = cfg.get("data", {})
+    encoder = BEVEncoder(grid=grid, channels=data.get("channels", ("max_height",)))
+    label_map = MotionLabelMap.default()
+    windows = [int(k) for k in args.windows.split(",")]
+    taus = [0.0] + [float(t) for t in args.taus.split(",")]
+    movers = set(args.movers.split(",")) if args.movers else None
+    # (kind, k, tau) -> [TP, FP, FN, FP in the movers sequences, windows]
+    tally: dict[tuple[str, int, float], list[int]] = defaultdict(lambda: [0, 0, 0, 0, 0])
+    for name in args.sequences.split(","):
+        seq = SemanticKITTISequence(args.root / "sequences" / name)
+        for t in range(len(seq)):
+            window = load_window(seq, t, int(data.get("num_frames", 3)))
+            enc = encoder.encode_window(window, label_map)
+            with torch.no_grad():
+                raw = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]
+            moving = model.tasks["motion"].decode(raw)["moving"][0].numpy()
+            semantic = window.frames[0].semantic
+            assert semantic is not None and enc.motion is not None, f"{name}: no labels"
+            counts = evidence_counts(window, grid, enc.cells)
+            for kind, (seen, points) in counts.items():
+                for k in windows:
+                    ev = component_evidence(moving, seen, points, k)
+                    for tau in taus:
+                        kept = moving & (ev >= tau) if tau > 0 else moving
+                        if args.points:
+                            motion = label_map.motion(semantic)
+                            pred = np.zeros(len(motion), dtype=bool)
+                            ok_cells = enc.cells >= 0
+                            pred[ok_cells] = kept.reshape(-1)[enc.cells[ok_cells]]
+                            truth, labelled = motion == MOVING, motion != IGNORE
+                        else:
+                            pred, truth = kept.reshape(-1), enc.motion.reshape(-1) == 1
+                            labelled = enc.motion.reshape(-1) != IGNORE
+                        row = tally[(kind, k, tau)]
+                        fp = int(np.count_nonzero(pred & ~truth & labelled))
+                        row[0] += int(np.count_nonzero(pred & truth & labelled))
+                        row[1] += fp
+                        row[2] += int(np.count_nonzero(~pred & truth & labelled))
+                        row[3] += fp if movers is None or name in movers else 0
+                        row[4] += 1
+    unit = "points" if args.points else "cells"
+    print(f"| evidence | window k | tau | moving IoU | recall | FP {unit} per scan |")
+    print("|---|---|---|---|---|---|")
+    for (kind, k, tau), (tp, fp, fn, fp_movers, scans) in sorted(tally.items()):
+        if tau == 0 and (kind, k) != ("one-way", windows[0]):
+            continue  # the ungated row once
+        label = "none (ungated)" if tau == 0 else kind
+        iou = tp / max(tp + fp_movers + fn, 1)
+        print(
+            f"| {label} | {k if tau else '-'} | {tau:g} | {iou:.3f} | {tp / max(tp + fn, 1):.3f}"
+            f" | {fp / max(scans, 1):.1f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
