@@ -20,6 +20,10 @@ false positives over all scans); otherwise BEV cells as the validation ``bev_iou
     .venv/bin/python scripts/free_space_gate.py CKPT data/real_composite 00,01,02,03,04,05,06,07 \\
         --points --movers 00,01,02,03
 
+``--instances`` prints instead, per moving class, how many moving objects of frame t (at least
+10 points in the grid, instance ids from the labels) have no one-way evidence on any of their
+points, and how far and how radially those moved since scan t-1 (centroids after compensation).
+
 Needs scipy (connected components).
 """
 
@@ -94,6 +98,49 @@ def component_evidence(
     return best[labels]
 
 
+def instance_rows(window: Window, grid: BEVGrid) -> list[tuple[int, bool, float, float]]:
+    """Per moving object of frame t with >= 10 points in the grid: (semantic id, any point with
+    one-way evidence, displacement [m] of its centroid since scan t-1, the radial part of it
+    [m], positive away from the sensor); NaNs where scan t-1 lacks the object."""
+    frame, past = window.frames[0], window.frames[1]
+    if frame.semantic is None or frame.instance is None or past.instance is None:
+        raise SystemExit("--instances needs instance labels in frames t and t-1")
+    cells = grid.linear_index(frame.points)
+    counts = evidence_counts(window, grid, cells)
+    inside = cells >= 0
+    free = np.zeros(len(cells), dtype=bool)
+    free[inside] = counts["one-way"][0][cells[inside]] > 0  # a cell with a seen-through point
+    moved = compensate(past.points, window.poses[1], window.poses[0])
+    out = []
+    moving = inside & (frame.semantic >= 251) & (frame.semantic <= 259)
+    pairs = np.unique(np.stack([frame.semantic[moving], frame.instance[moving]], axis=1), axis=0)
+    for sem, inst in pairs.tolist():
+        own = moving & (frame.semantic == sem) & (frame.instance == inst)
+        if np.count_nonzero(own) < 10:
+            continue
+        centre = frame.points[own, :2].mean(axis=0)
+        before = past.instance == inst
+        step = radial = float("nan")
+        if np.count_nonzero(before) >= 10:
+            d = centre - moved[before, :2].mean(axis=0)
+            step = float(np.linalg.norm(d))
+            radial = float(d @ centre / max(float(np.linalg.norm(centre)), 1e-9))
+        out.append((sem, bool(free[own].any()), step, radial))
+    return out
+
+
+def print_instances(rows: list[tuple[int, bool, float, float]]) -> None:
+    print("| class | objects | without evidence | their median step | of them receding |")
+    print("|---|---|---|---|---|")
+    for sem in sorted({r[0] for r in rows}):
+        mine = [r for r in rows if r[0] == sem]
+        lacking = [r for r in mine if not r[1]]
+        steps = np.array([r[2] for r in lacking])
+        receding = [r for r in lacking if r[3] > 0.5 * r[2]]
+        median = f"{np.nanmedian(steps):.2f} m" if np.isfinite(steps).any() else "-"
+        print(f"| {sem} | {len(mine)} | {len(lacking)} | {median} | {len(receding)} |")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("ckpt", type=Path)
@@ -103,7 +150,17 @@ def main() -> None:
     p.add_argument("--movers", default="", help="with --points: the sequences the IoU is over")
     p.add_argument("--windows", default="0,15", help="evidence windows k (cells; 0: component)")
     p.add_argument("--taus", default="0.01,0.02,0.03,0.05", help="thresholds")
+    p.add_argument("--instances", action="store_true", help="moving objects without evidence")
     args = p.parse_args()
+    if args.instances:
+        grid = grid_from_config(load_model(args.ckpt)[1], str(args.ckpt))
+        rows = []
+        for name in args.sequences.split(","):
+            seq = SemanticKITTISequence(args.root / "sequences" / name)
+            for t in range(2, len(seq)):
+                rows += instance_rows(load_window(seq, t, 3), grid)
+        print_instances(rows)
+        return
     torch.set_num_threads(1)
     model, cfg = load_model(args.ckpt)
     model.eval()

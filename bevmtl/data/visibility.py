@@ -88,30 +88,34 @@ def _polar(
     col``; -1 outside the elevation window, within ``MIN_RANGE`` or not finite) of the points
     ``xyz (N, >=3)``, mapped first by the rigid ``transform (4, 4)`` if given. ``origin`` is in
     the frame after the transform."""
-    pts = np.asarray(xyz, dtype=np.float32)  # no copy for float32 scans
-    f32 = np.float32
-    cols = [pts[:, i] for i in range(3)]  # strided views: each op below writes a fresh row
-    if transform is None:
-        x, y, z = (c - f32(o) for c, o in zip(cols, origin, strict=True))
-    else:
-        m = np.asarray(transform, dtype=np.float64)
-        off = m[:3, 3] - origin
-        x, y, z = (
-            cols[0] * f32(m[i, 0]) + cols[1] * f32(m[i, 1]) + cols[2] * f32(m[i, 2]) + f32(off[i])
-            for i in range(3)
-        )
-    horizontal = np.sqrt(x * x + y * y)
-    rng = np.sqrt(horizontal * horizontal + z * z)
-    el = np.arctan2(z, horizontal)
-    az = np.arctan2(y, x)
-    with np.errstate(invalid="ignore"):  # NaN coordinates: not ok below
+    # far-out and non-finite coordinates overflow or turn NaN on the way: they end up not ok
+    with np.errstate(over="ignore", invalid="ignore"):
+        pts = np.asarray(xyz, dtype=np.float32)  # no copy for float32 scans
+        f32 = np.float32
+        cols = [pts[:, i] for i in range(3)]  # strided views: each op below writes a fresh row
+        if transform is None:
+            x, y, z = (c - f32(o) for c, o in zip(cols, origin, strict=True))
+        else:
+            m = np.asarray(transform, dtype=np.float64)
+            off = m[:3, 3] - origin
+            x, y, z = (
+                cols[0] * f32(m[i, 0])
+                + cols[1] * f32(m[i, 1])
+                + cols[2] * f32(m[i, 2])
+                + f32(off[i])
+                for i in range(3)
+            )
+        horizontal = np.sqrt(x * x + y * y)
+        rng = np.sqrt(horizontal * horizontal + z * z)
+        el = np.arctan2(z, horizontal)
+        az = np.arctan2(y, x)
         ok = (el >= f32(_EL0)) & (el < f32(_EL1)) & (rng >= f32(MIN_RANGE)) & np.isfinite(rng)
-    el -= f32(_EL0)
-    el *= f32(_ROWS_PER_RAD)
-    az += f32(math.pi)
-    az *= f32(_COLS_PER_RAD)
-    row = np.minimum(np.where(ok, el, 0).astype(np.int64), _ROWS - 1)
-    col = np.minimum(np.where(ok, az, 0).astype(np.int64), _COLS - 1)  # az = +pi: last bin
+        el -= f32(_EL0)
+        el *= f32(_ROWS_PER_RAD)
+        az += f32(math.pi)
+        az *= f32(_COLS_PER_RAD)
+        row = np.minimum(np.where(ok, el, 0).astype(np.int64), _ROWS - 1)
+        col = np.minimum(np.where(ok, az, 0).astype(np.int64), _COLS - 1)  # az = +pi: last bin
     return rng, np.where(ok, row * _COLS + col, -1)
 
 
@@ -174,4 +178,3 @@ class RangeImage:
             beyond = seen > r * np.float32(1.0 + FREE_MARGIN_PER_METRE) + np.float32(FREE_MARGIN)
             out[ok] = beyond & np.isfinite(seen)  # no return nearby: unknown, not free
         return out
-
