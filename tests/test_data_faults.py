@@ -354,6 +354,7 @@ def test_encoder_drops_non_finite_points_and_keeps_channels_finite() -> None:
         "semantic_person": 0.0,
         "semantic_two_wheeler": 0.0,
         "free_space": 0.0,  # one scan: nothing to compare with
+        "vacated": 0.0,
     }
     for k, name in enumerate(CHANNELS):
         assert out.bev[k, 10, 160] == pytest.approx(want[name], abs=1e-6), name

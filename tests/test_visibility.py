@@ -187,6 +187,35 @@ def test_free_space_zero_for_a_repeat_of_scan_t_and_a_single_scan() -> None:
     assert not enc.encode(window.frames[0].points).bev[1].any()
 
 
+def test_vacated_marks_the_space_an_object_left() -> None:
+    """Scan t-1 (1 m behind) saw the wall and, 5 m ahead of scan t, an object that has gone by
+    scan t, which sees the wall through that space: the object's cell in t-1's slot is vacated
+    (and so in t's slot, the largest of the past ones); nothing arrived, so no free space."""
+    wall = plane_x(10.0, (-3.0, 3.0), (-1.0, 1.0), step=0.05)
+    leaver = plane_x(6.0, (0.05, 0.45), (-0.5, 0.45), step=0.05)
+    pose_k = np.eye(4)
+    pose_k[0, 3] = -1.0
+    window = Window(
+        sequence="00",
+        frame_ids=(1, 0),
+        frames=(
+            _frame(plane_x(9.0, (-3.0, 3.0), (-1.0, 1.0), step=0.05)),
+            _frame(np.vstack([wall, leaver])),
+        ),
+        poses=np.stack([np.eye(4), pose_k]),
+        padded=(False, False),
+    )
+    enc = BEVEncoder(grid=GRID, channels=("occupancy", "free_space", "vacated"))
+    bev = enc.encode_window(window).bev
+    cell = GRID.linear_index(np.array([[5.0, 0.2, 0.0]]))[0]
+    expected = np.zeros(GRID.shape, dtype=np.float32)
+    expected[divmod(int(cell), GRID.shape[1])] = 1.0
+    np.testing.assert_array_equal(bev[1, 2], expected)
+    np.testing.assert_array_equal(bev[0, 2], expected)
+    assert not bev[:, 1].any()
+    np.testing.assert_array_equal(bev, enc.encode_window(compensate_window(window)).bev)
+
+
 # ---------------------------------------------------------------------- real scans
 
 NEAR = BEVGrid(x_range=(0.0, 25.6), y_range=(-9.6, 9.6), z_range=(-2.73, 1.27), resolution=0.1)

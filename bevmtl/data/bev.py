@@ -25,6 +25,11 @@ Channels (each normalised to [0, 1], always finite; empty cells are 0):
   Unlike the other channels it compares two scans, so it tells a mover's new position (seen
   empty before) from a wall or pole seen from a new angle (new cells in the raster, but hidden
   before, not seen empty).
+* ``vacated``: the other direction, in past frame k's slot: the share of scan k's points
+  (compensated into frame t) in the cell that lie where scan t sees through: space an object
+  has left. An object driving away from the sensor covers only space its own earlier body hid,
+  so it shows no ``free_space``, but the space it left is ``vacated``. Frame t's slot holds the
+  largest share of the past slots. Like ``free_space`` it needs the whole window.
 
 Cell labels (``(H, W) uint8``): 0 static, 1 moving, 255 ignore = no labelled point in the cell
 (empty, or only unlabeled/outlier points). ``label_rule="any"`` marks a cell moving if any of its
@@ -51,12 +56,13 @@ from bevmtl.data.motion import relative_transform
 from bevmtl.data.semantickitti import DataError, Window
 from bevmtl.data.visibility import RangeImage
 from bevmtl.errors import ConfigError
-from bevmtl.geometry import BEVGrid
+from bevmtl.geometry import BEVGrid, rigid_transform_rows
 
 __all__ = [
     "CHANNELS",
     "DEFAULT_CHANNELS",
     "SEMANTIC_GROUPS",
+    "VISIBILITY_CHANNELS",
     "BEVEncoder",
     "EncodedScan",
     "EncodedWindow",
@@ -80,7 +86,10 @@ CHANNELS: tuple[str, ...] = (
     "occupancy",
     *SEMANTIC_GROUPS,
     "free_space",
+    "vacated",
 )
+#: Channels that compare the scans of a window (``encode_window`` fills them).
+VISIBILITY_CHANNELS = ("free_space", "vacated")
 
 
 def _group_table(ids: Sequence[int]) -> npt.NDArray[np.bool_]:
@@ -309,7 +318,7 @@ class BEVEncoder:
             elif name in _GROUP_TABLES:
                 assert semantic is not None
                 row[idx[_GROUP_TABLES[name][semantic[sel]]]] = 1.0
-            # "free_space" compares scans: encode_window fills it (zeros here)
+            # VISIBILITY_CHANNELS compare scans: encode_window fills them (zeros here)
         return EncodedScan(out, sel, idx, len(pts), dropped)
 
     # ------------------------------------------------------------------ labels -> cells
@@ -381,8 +390,8 @@ class BEVEncoder:
             scans[key] = self._rasterise(frame.points, rel, bev[k], frame.semantic)
             first[key] = k
         current = scans[id(window.frames[0])]
-        if "free_space" in self.channels:
-            self._free_space(window, current, compensate, bev)
+        if any(c in VISIBILITY_CHANNELS for c in self.channels):
+            self._visibility(window, scans, compensate, bev)
         motion = point_motion = None
         sem = window.frames[0].semantic
         if sem is not None:
@@ -392,49 +401,85 @@ class BEVEncoder:
             bev, motion, current.cells, point_motion, window.padded, current.dropped
         )
 
-    def _free_space(
+    def _visibility(
         self,
         window: Window,
-        current: EncodedScan,
+        scans: dict[int, EncodedScan],
         compensate: bool,
         bev: npt.NDArray[np.float32],
     ) -> None:
-        """Fill the ``free_space`` channel of ``bev (T, C, H, W)``: per past frame k, the share
-        of frame t's in-grid points (``current``) in each cell that lie where scan k saw through;
-        frame t's slot gets the share seen through by any past frame.
+        """Fill the ``free_space`` and ``vacated`` channels of ``bev (T, C, H, W)`` (those that
+        are configured) from the rasterised scans ``scans`` (frame object id -> its
+        ``EncodedScan`` in frame t's grid).
+
+        Per past frame k: ``free_space`` is the share of frame t's in-grid points in each cell
+        that lie where scan k saw through, ``vacated`` the share of scan k's in-grid points that
+        lie where scan t sees through; frame t's slot gets the share of its points seen through
+        by any past frame, and the largest ``vacated`` share.
 
         Everything happens in the frame of scan t's points: scan k's points and sensor position
         (``Window.sensor_origins``) go there with ``inv(T_t) . T_k`` (identity without
-        compensation, as for the raster), and its range image is binned about frame t's axes.
+        compensation, as for the raster), and range images are binned about frame t's axes.
         A raw window and the same window after ``compensate_window`` (as the augmentation
-        pipeline hands it over) therefore give the same channel: bins about each scan's own
+        pipeline hands it over) therefore give the same channels: bins about each scan's own
         axes would differ by the few degrees the car turned between the scans."""
-        c = self.channels.index("free_space")
         n_cells = self.grid.num_cells
-        count = np.bincount(current.cell, minlength=n_cells)
-        occupied = np.flatnonzero(count)
-        xyz_t = window.frames[0].points[current.sel, :3]
+        frame_t = window.frames[0]
+        current = scans[id(frame_t)]
         origins = window.sensor_origins()
         pose_t = window.poses[0]
-        seen: dict[int, npt.NDArray[np.bool_]] = {id(window.frames[0]): np.zeros(len(xyz_t), bool)}
+        xyz_t = frame_t.points[current.sel, :3]
+        c_free = self.channels.index("free_space") if "free_space" in self.channels else None
+        c_left = self.channels.index("vacated") if "vacated" in self.channels else None
+        image_t = RangeImage.from_points(frame_t.points, origins[0]) if c_left is not None else None
+
+        def share(enc: EncodedScan, flags: npt.NDArray[np.bool_]) -> npt.NDArray[np.float32]:
+            """``(H * W,)`` share of ``enc``'s in-grid points per cell with ``flags`` set."""
+            count = np.bincount(enc.cell, minlength=n_cells)
+            occupied = np.flatnonzero(count)
+            out = np.zeros(n_cells, dtype=np.float32)
+            out[occupied] = (
+                np.bincount(enc.cell[flags], minlength=n_cells)[occupied] / count[occupied]
+            )
+            return out
+
+        done: dict[int, tuple[npt.NDArray[np.bool_], npt.NDArray[np.float32] | None]] = {}
         any_free = np.zeros(len(xyz_t), dtype=bool)
         for k in range(1, window.num_frames):
             frame = window.frames[k]
-            if id(frame) not in seen:
-                origin = origins[k]
-                rel = relative_transform(window.poses[k], pose_t) if compensate else None
-                if rel is not None and np.allclose(rel, np.eye(4), rtol=0.0, atol=1e-12):
-                    rel = None
-                if rel is not None:
-                    origin = rel[:3, :3] @ origin + rel[:3, 3]
-                image = RangeImage.from_points(frame.points, origin, transform=rel)
-                seen[id(frame)] = image.free(xyz_t)
-            free = seen[id(frame)]
-            any_free |= free
-            share = np.bincount(current.cell[free], minlength=n_cells)[occupied] / count[occupied]
-            bev[k, c].reshape(n_cells)[occupied] = share
-        share = np.bincount(current.cell[any_free], minlength=n_cells)[occupied] / count[occupied]
-        bev[0, c].reshape(n_cells)[occupied] = share
+            key = id(frame)
+            if key not in done:
+                if key == id(frame_t):  # a repeat of scan t: nothing moved
+                    done[key] = (np.zeros(len(xyz_t), dtype=bool), None)
+                else:
+                    origin = origins[k]
+                    rel = relative_transform(window.poses[k], pose_t) if compensate else None
+                    if rel is not None and np.allclose(rel, np.eye(4), rtol=0.0, atol=1e-12):
+                        rel = None
+                    if rel is not None:
+                        origin = rel[:3, :3] @ origin + rel[:3, 3]
+                    free = np.zeros(len(xyz_t), dtype=bool)
+                    if c_free is not None:
+                        image = RangeImage.from_points(frame.points, origin, transform=rel)
+                        free = image.free(xyz_t)
+                    left = None
+                    if image_t is not None:
+                        enc_k = scans[key]
+                        xyz_k = frame.points[enc_k.sel, :3]
+                        if rel is not None:
+                            xyz_k = rigid_transform_rows(np.ascontiguousarray(xyz_k.T), rel).T
+                        left = share(enc_k, image_t.free(xyz_k))
+                    done[key] = (free, left)
+            free, left = done[key]
+            if c_free is not None:
+                any_free |= free
+                bev[k, c_free].reshape(n_cells)[:] = share(current, free)
+            if c_left is not None and left is not None:
+                bev[k, c_left].reshape(n_cells)[:] = left
+        if c_free is not None:
+            bev[0, c_free].reshape(n_cells)[:] = share(current, any_free)
+        if c_left is not None and window.num_frames > 1:
+            np.max(bev[1:, c_left], axis=0, out=bev[0, c_left])
 
 
 def _zeroed(out: npt.NDArray[np.float32] | None, shape: tuple[int, ...]) -> npt.NDArray[np.float32]:

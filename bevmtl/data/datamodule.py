@@ -45,7 +45,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from bevmtl.data.augment import Compose, FrozenWindow, moving_points
-from bevmtl.data.bev import DEFAULT_CHANNELS, BEVEncoder, LabelRule
+from bevmtl.data.bev import DEFAULT_CHANNELS, VISIBILITY_CHANNELS, BEVEncoder, LabelRule
 from bevmtl.data.boxes import Boxes
 from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
 from bevmtl.data.requests import DataRequest, SampleFields, merge_requests, stack_fields
@@ -763,9 +763,10 @@ class BEVDataModule(pl.LightningDataModule):
     ) -> WindowDataset:
         cache = None
         if self.cache:
-            # the free-space test's constants only where the channel is used, so that every
+            # the free-space test's constants only where a channel uses them, so that every
             # other cache keeps its name
-            free = [free_space_fingerprint()] if "free_space" in self.encoder.channels else []
+            compares = any(c in VISIBILITY_CHANNELS for c in self.encoder.channels)
+            free = [free_space_fingerprint()] if compares else []
             fp = _fingerprint(
                 self.grid.to_dict(),
                 list(self.encoder.channels),

@@ -17,11 +17,16 @@ free space. Bins are a little coarser than an HDL-64E's beams: 0.4 deg in elevat
 them, within ``MIN_RANGE`` of the sensor, or in a direction where no return lies nearby, is
 "unknown" and counts as not free.
 
+The ``vacated`` channel runs the same test the other way round: scan k's points that lie where
+scan t sees through mark space an object has left, which is the only evidence an object moving
+straight away from the sensor leaves (it covers space its own earlier body hid).
+
 Frames: every function works in one frame ``F`` (metres) in which the scan's points (or the
-transform that takes them there) and its sensor position are given. The ``free_space`` channel
-(``bevmtl.data.bev``) uses frame t for every scan of a window, with each sensor's position from
-``Window.sensor_origins``, so bins are about frame t's axes: the few degrees a car turns between
-scans only shift azimuths, and its pitch and roll change far less than a bin.
+transform that takes them there) and its sensor position are given. The ``free_space`` and
+``vacated`` channels (``bevmtl.data.bev``) use frame t for every scan of a window, with each
+sensor's position from ``Window.sensor_origins``, so bins are about frame t's axes: the few
+degrees a car turns between scans only shift azimuths, and its pitch and roll change far less
+than a bin.
 """
 
 from __future__ import annotations

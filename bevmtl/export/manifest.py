@@ -100,6 +100,12 @@ def channel_normalisation(encoder: BEVEncoder) -> list[dict[str, Any]]:
             "past frame",
             **free_space_fingerprint(),
         },
+        "vacated": {
+            "formula": "share of this frame's points (compensated into frame t) in the cell that "
+            "lie where scan t sees through (the same test, the scans swapped); frame t's slot: "
+            "the largest share of the past frames",
+            **free_space_fingerprint(),
+        },
     }
     return [{"name": c, **table[c], "range": [0.0, 1.0], "empty": 0.0} for c in encoder.channels]
 
