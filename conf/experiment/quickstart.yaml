@@ -15,11 +15,13 @@
 #   at once, and filtering those windows out hides every car standing in a driving lane from
 #   training, after which the network calls such cars moving;
 # - Lovasz-softmax added to the weighted cross-entropy;
-# - a fourth input channel, free_space (bevmtl.data.visibility): the share of scan t's points in
-#   each cell that lie where an earlier scan's laser went through. With it, seeds 0 and 1 scored
-#   0.705 and 0.725 on the synthetic validation (0.665 and 0.645 without), and on real scans a
-#   walker IoU of 0.356 and 0.280 (0.348 and 0.207) with 393 and 619 false positives per scan
-#   (396 and 852). It costs about 25 ms more preprocessing per window on one core.
+# - two more input channels that compare the scans of a window (bevmtl.data.visibility):
+#   free_space, the share of scan t's points in a cell that lie where an earlier scan's laser went
+#   through, and vacated, the share of an earlier scan's points that lie where scan t's laser goes
+#   through. Seed 0 with both: 0.685 on the synthetic validation (0.705 with free_space alone,
+#   0.665 with neither), and on real scans a walker IoU of 0.437 (0.356, 0.348) with 284 false
+#   positives per scan (393, 396); seed 1: SEED1_LINE. They cost about 35 ms more
+#   preprocessing per window on one core.
 defaults:
   - override /data: synthetic
   - override /grid: near    # 25.6 m x 19.2 m at 0.1 m: 256 x 192 cells
@@ -30,7 +32,7 @@ defaults:
 
 task_name: quickstart
 data:
-  channels: [max_height, max_intensity, log_density, free_space]
+  channels: [max_height, max_intensity, log_density, free_space, vacated]
   min_moving_points: 0
   batch_size: 4
   cache: true
