@@ -62,6 +62,7 @@ import statistics  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+from functools import partial  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -127,18 +128,20 @@ def bench_preprocessing(seq: SemanticKITTISequence, t: int, num_frames: int, rep
         "WINDOW into a reused buffer (out=)",
         time_call(lambda: enc.encode_window(window, out=out), repeat),
     )
-    # the free-space channel compares scans: one range image per past scan, one query of t's
-    # in-grid points against each
+    # the channels that compare scans (bevmtl.data.visibility)
     _row(
         "range image of one scan (free_space)",
         time_call(lambda: RangeImage.from_points(frame.points), repeat),
     )
-    free = BEVEncoder(channels=(*enc.channels, "free_space"))
-    _row(
-        "WINDOW + free_space channel",
-        time_call(lambda: free.encode_window(window), repeat),
-        f"{num_frames - 1} range images",
-    )
+    # free_space: a range image per past scan; vacated: one of scan t besides
+    setups = ((("free_space",), num_frames - 1), (("free_space", "vacated"), num_frames))
+    for extra, images in setups:
+        encode = BEVEncoder(channels=(*enc.channels, *extra)).encode_window
+        _row(
+            f"WINDOW + {' + '.join(extra)}",
+            time_call(partial(encode, window), repeat),
+            f"{images} range images",
+        )
 
 
 def bench_generator(frames: int, repeat: int) -> None:
