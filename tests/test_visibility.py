@@ -4,6 +4,7 @@ walls, poles and walkers, the azimuth seam, frames, and the real-scan composite.
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -252,3 +253,22 @@ def test_real_walkers_stand_in_free_space_real_background_does_not(
     assert total[MOVING] > 500 and total[STATIC] > 100_000
     moving, static = (flagged[c] / total[c] for c in (MOVING, STATIC))
     assert moving > 0.08 and static < 0.003 and moving > 30 * static
+
+
+def test_far_out_poses_stay_silent() -> None:
+    """A past pose a 1e300 m away (hypothesis found it): no overflow warning, nothing free."""
+    pose = np.eye(4)
+    pose[0, 3] = 1e300
+    window = walker_window()
+    window = Window(
+        sequence="00",
+        frame_ids=(1, 0),
+        frames=window.frames,
+        poses=np.stack([np.eye(4), pose]),
+        padded=(False, False),
+    )
+    enc = BEVEncoder(grid=GRID, channels=("occupancy", "free_space", "vacated"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        bev = enc.encode_window(window).bev
+    assert not bev[:, 1:].any()

@@ -467,7 +467,9 @@ class BEVEncoder:
                         enc_k = scans[key]
                         xyz_k = frame.points[enc_k.sel, :3]
                         if rel is not None:
-                            xyz_k = rigid_transform_rows(np.ascontiguousarray(xyz_k.T), rel).T
+                            with np.errstate(over="ignore", invalid="ignore"):  # as the raster
+                                rows = np.ascontiguousarray(xyz_k.T)
+                                xyz_k = rigid_transform_rows(rows, rel).T
                         left = share(enc_k, image_t.free(xyz_k))
                     done[key] = (free, left)
             free, left = done[key]
