@@ -1,6 +1,6 @@
 # @package _global_
 # The main job (python3 dev.py run): LiMoSeg on the synthetic default, sized to train on a
-# 2-core CPU in about 13 minutes. It differs from the paper's setup (experiment=limoseg) on
+# 2-core CPU in about 16 minutes. It differs from the paper's setup (experiment=limoseg) on
 # purpose:
 # - a 25.6 m x 19.2 m grid in front of the car at the paper's 0.1 m (256 x 192 cells), not
 #   48 m x 32 m (480 x 320): 3.1x fewer cells; walkers beyond 25.6 m are not seen. (Until
