@@ -56,7 +56,7 @@ from bevmtl.data.motion import relative_transform
 from bevmtl.data.semantickitti import DataError, Window
 from bevmtl.data.visibility import RangeImage
 from bevmtl.errors import ConfigError
-from bevmtl.geometry import BEVGrid, rigid_transform_rows
+from bevmtl.geometry import BEVGrid
 
 __all__ = [
     "CHANNELS",
@@ -465,12 +465,7 @@ class BEVEncoder:
                     left = None
                     if image_t is not None:
                         enc_k = scans[key]
-                        xyz_k = frame.points[enc_k.sel, :3]
-                        if rel is not None:
-                            with np.errstate(over="ignore", invalid="ignore"):  # as the raster
-                                rows = np.ascontiguousarray(xyz_k.T)
-                                xyz_k = rigid_transform_rows(rows, rel).T
-                        left = share(enc_k, image_t.free(xyz_k))
+                        left = share(enc_k, image_t.free(frame.points[enc_k.sel], transform=rel))
                     done[key] = (free, left)
             free, left = done[key]
             if c_free is not None:

@@ -170,11 +170,15 @@ class RangeImage:
         np.minimum(v[:-1], h[1:], out=v[:-1])
         return cls(v, o)
 
-    def free(self, xyz: npt.NDArray[np.floating]) -> npt.NDArray[np.bool_]:
-        """``(M,) bool``: which points ``(M, >=3)`` [m] (frame ``F``) lie in space this scan saw
-        through, i.e. its nearest return about their direction is more than ``FREE_MARGIN +
-        FREE_MARGIN_PER_METRE * range`` beyond them. Unknown directions are False."""
-        rng, flat = _polar(xyz, self.origin)
+    def free(
+        self, xyz: npt.NDArray[np.floating], transform: npt.ArrayLike | None = None
+    ) -> npt.NDArray[np.bool_]:
+        """``(M,) bool``: which points ``(M, >=3)`` [m] (frame ``F``, or mapped there by the
+        rigid ``transform (4, 4)``) lie in space this scan saw through, i.e. its nearest return
+        about their direction is more than ``FREE_MARGIN + FREE_MARGIN_PER_METRE * range``
+        beyond them. Unknown directions are False."""
+        tf = None if transform is None else np.asarray(transform, dtype=np.float64)
+        rng, flat = _polar(xyz, self.origin, tf)
         out = np.zeros(len(rng), dtype=bool)
         ok = np.flatnonzero(flat >= 0)
         if ok.size:
