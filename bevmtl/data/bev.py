@@ -433,10 +433,14 @@ class BEVEncoder:
         c_left = self.channels.index("vacated") if "vacated" in self.channels else None
         image_t = RangeImage.from_points(frame_t.points, origins[0]) if c_left is not None else None
 
+        counts: dict[int, tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]] = {}
+
         def share(enc: EncodedScan, flags: npt.NDArray[np.bool_]) -> npt.NDArray[np.float32]:
             """``(H * W,)`` share of ``enc``'s in-grid points per cell with ``flags`` set."""
-            count = np.bincount(enc.cell, minlength=n_cells)
-            occupied = np.flatnonzero(count)
+            if id(enc) not in counts:  # frame t's counts serve every slot
+                count = np.bincount(enc.cell, minlength=n_cells)
+                counts[id(enc)] = (count, np.flatnonzero(count))
+            count, occupied = counts[id(enc)]
             out = np.zeros(n_cells, dtype=np.float32)
             out[occupied] = (
                 np.bincount(enc.cell[flags], minlength=n_cells)[occupied] / count[occupied]
