@@ -911,6 +911,45 @@ def test_existing_default_made_with_another_config_is_kept_with_a_warning(
     assert prepare({**asked, "num_frames": 3}) == []
 
 
+def test_parked_clearance_lets_parked_cars_stand_beside_the_ego_lane() -> None:
+    """``parked_clearance`` is the gap a car that never moves keeps from the ego's keep-out box
+    (10 x 2.2 m); moving cars keep ``car_clearance`` (3.5 m) whatever it is."""
+    from bevmtl.data.synth.agents import _EGO_KEEP_OUT, _aabb
+
+    def gaps(cfg: SynthConfig) -> list[tuple[bool, float]]:
+        """(moving, smallest gap [m] between its footprint and the keep-out box) per car."""
+        scene = render._build_scene(cfg, 5)
+        out = []
+        for agent in scene.agents:
+            if agent.cls != "car":
+                continue
+            frames = range(agent.first, agent.last + 1)
+            ego = np.array([scene.ego.pose(i) for i in frames])
+            box = _aabb(ego[:, :2], *_EGO_KEEP_OUT, ego[:, 3])
+            a = agent.aabb
+            sep = np.max(
+                [
+                    a[:, 0] - box[:, 1],
+                    box[:, 0] - a[:, 1],
+                    a[:, 2] - box[:, 3],
+                    box[:, 2] - a[:, 3],
+                ],
+                axis=0,
+            )
+            out.append((bool(agent.moving.any()), float(sep.min())))
+        return out
+
+    cfg = SynthConfig(num_frames=8, num_azimuth=1024)
+    default = gaps(cfg)
+    near = gaps(dataclasses.replace(cfg, parked_clearance=0.5))
+    assert min(g for _, g in default) >= 3.5
+    assert any(m for m, _ in near) and min(g for m, g in near if m) >= 3.5
+    parked = [g for m, g in near if not m]
+    assert min(parked) >= 0.5 and sum(g < 3.5 for g in parked) >= 1
+    with pytest.raises(ValueError, match="parked_clearance must be null or a number in"):
+        SynthConfig(parked_clearance=-1.0)
+
+
 def test_streets_without_a_bike_lane_bring_the_kerb_nearer() -> None:
     cfg = SynthConfig(num_frames=4, num_azimuth=1024)
     with_lane = render._build_scene(cfg, 5)

@@ -308,7 +308,10 @@ class _AgentSampler:
             return False
         f0, f1 = int(near[0]), int(near[-1])
         box = _aabb(xy[f0 : f1 + 1], size[0], size[1], yaw)
-        margin = max(self.cfg.car_clearance, 0.5) if cls == "car" else 0.5
+        clearance = self.cfg.car_clearance
+        if cls == "car" and not moving_all.any() and self.cfg.parked_clearance is not None:
+            clearance = self.cfg.parked_clearance
+        margin = max(clearance, 0.5) if cls == "car" else 0.5
         if _overlap(box, self.ego_aabb[f0 : f1 + 1], margin).any():
             return False
         if avoid_obstacles and len(self.obstacles):

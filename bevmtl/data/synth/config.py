@@ -119,6 +119,11 @@ class SynthConfig:
             ego's lane or passing it closely are left out. (With 0.5 instead of 3.5 the main job
             scored 0.41 instead of 0.67 on the synthetic validation and marked 1,130 static
             points per real scan as moving instead of about 400.)
+        parked_clearance: the same gap for cars that never move in the sequence (parked), or
+            None: ``car_clearance``. A small value puts parked cars beside the ego's lane, as on
+            KITTI's residential streets, while moving cars keep ``car_clearance``. (With 0.5 the
+            main job, seeds 0 / 1, marked 399 / 408 static points per real scan as moving
+            instead of 284 / 473, and the van 3.3 m beside the car drew no fewer of them.)
         hedge_share: probability that a gap between buildings is closed by a hedge (a row of
             overlapping bushes) instead of a few bushes.
     """
@@ -185,6 +190,7 @@ class SynthConfig:
     hedge_share: float = 0.9
     verge_shrubs: float = 0.7
     car_clearance: float = 3.5
+    parked_clearance: float | None = None
     bike_lane_share: float = 1.0
 
     def __post_init__(self) -> None:
@@ -266,6 +272,15 @@ class SynthConfig:
                 raise ValueError(
                     f"SynthConfig.{name} must be a number in [{lo}, {hi}], got {value!r}"
                 )
+        pc = self.parked_clearance
+        if pc is not None and (
+            isinstance(pc, bool)
+            or not isinstance(pc, int | float | np.number)
+            or not 0.0 <= float(pc) <= 50.0
+        ):
+            raise ValueError(
+                f"SynthConfig.parked_clearance must be null or a number in [0, 50], got {pc!r}"
+            )
         if self.fov_down_deg >= self.fov_up_deg:
             raise ValueError(
                 f"SynthConfig.fov_down_deg ({self.fov_down_deg}) must be below fov_up_deg "
@@ -313,11 +328,21 @@ class SynthConfig:
 
 
 def _field_value(name: str, text: str) -> Any:
-    """``text`` as the type of ``SynthConfig.name``'s default (bool, int, float, else str)."""
+    """``text`` as the type of ``SynthConfig.name``'s default (bool, int, float, else str; a
+    field that defaults to None takes null/none or a number)."""
     fields = {f.name: f for f in dataclasses.fields(SynthConfig)}
     if name not in fields:
         raise ValueError(f"unknown SynthConfig field {name!r}; known: {', '.join(fields)}")
     default = fields[name].default
+    if default is None:
+        if text.strip().lower() in ("null", "none"):
+            return None
+        try:
+            return float(text)
+        except ValueError as err:
+            raise ValueError(
+                f"SynthConfig.{name}: expected null or a number, got {text!r}"
+            ) from err
     if isinstance(default, bool):  # before int: bool is an int subclass
         low = text.strip().lower()
         if low in ("1", "true", "yes", "on"):
