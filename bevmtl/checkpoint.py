@@ -50,6 +50,7 @@ if TYPE_CHECKING:
 __all__ = [
     "ENTRY_POINT_GROUP",
     "CheckpointError",
+    "apply_decode_options",
     "apply_trained_data",
     "build_model",
     "check_data",
@@ -389,6 +390,28 @@ def require_model_type(model: Any, cls: type, where: str) -> None:
         raise CheckpointError(
             f"{where}: holds a {type(model).__name__}, not a bevmtl {cls.__name__}"
         )
+
+
+def apply_decode_options(model: MultiTaskModel, options: Any, where: str) -> None:
+    """Set the decode options ``options`` (task -> option -> value, e.g. a config's ``decode``
+    node; ``None`` or empty: nothing) on ``model``'s tasks; ``ConfigError`` naming ``where``
+    and the option for an unknown task or option or a bad value."""
+    from omegaconf import DictConfig, OmegaConf
+
+    from bevmtl.errors import ConfigError
+
+    if isinstance(options, DictConfig):
+        options = OmegaConf.to_container(options, resolve=True)
+    if not options:
+        return
+    if not isinstance(options, Mapping) or any(
+        not isinstance(v, Mapping) for v in options.values()
+    ):
+        raise ConfigError(f"{where}: expected task -> {{option: value}}, got {options!r}")
+    try:
+        model.set_decode_options(options)
+    except ValueError as err:
+        raise ConfigError(f"{where}: {err}") from None
 
 
 def names(values: Sequence[Any] | None) -> tuple[str, ...]:

@@ -178,6 +178,19 @@ class StreamingPredictor:
             model = build_model(manifest["model"], where, trusted_targets)
         require_model_type(model, MultiTaskModel, where)
         assert isinstance(model, MultiTaskModel)
+        # the operating point exported (older manifests: the stored config's)
+        records = manifest.get("tasks")
+        if not isinstance(records, dict):
+            records = {}
+        options = {
+            n: r["decode_options"]
+            for n, r in records.items()
+            if isinstance(r, dict) and isinstance(r.get("decode_options"), dict)
+        }
+        try:
+            model.set_decode_options(options)
+        except ValueError as err:
+            raise ManifestError(f"{where}: tasks.*.decode_options: {err}") from None
         return cls(runner, encoder_from_manifest(manifest), int(manifest["num_frames"]), model)
 
     @classmethod

@@ -16,6 +16,9 @@ ckpt_path: ???
 # layers and installed plugins' declared ones (bevmtl.checkpoint): only for files you trust
 trusted_targets: []
 split: val            # a split of data.splits
+# operating point: task -> decode option -> value, changed from the checkpoint's; each task
+# lists its own (Task.decode_options, see conf/task/), e.g. +decode.<task>.threshold=0.8
+decode: {}
 write_predictions: true
 predictions_dir: ${paths.output_dir}/predictions
 batch_size: ${data.batch_size}

@@ -18,3 +18,6 @@ ckpt_path: ???
 # layers and installed plugins' declared ones (bevmtl.checkpoint): only for files you trust
 trusted_targets: []
 out_dir: ${paths.output_dir}
+# operating point the manifest records and deployment applies: task -> decode option -> value
+# (Task.decode_options, see conf/task/), e.g. +decode.<task>.threshold=0.8
+decode: {}

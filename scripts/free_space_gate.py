@@ -11,10 +11,13 @@ evidence just outside the mask). Seen-through points are
 * two-way: plus the past scans' points (compensated into frame t) lying where scan t sees
   through: space an object left, which a receding object shows and the one-way test cannot.
 
-It prints, per evidence kind, window and threshold, the moving IoU, recall and false positives
-per scan. ``--points`` scores points as ``bevmtl-composite score`` does (every labelled point of
-frame t; points outside the grid are predicted static; IoU over the ``--movers`` sequences,
-false positives over all scans); otherwise BEV cells as the validation ``bev_iou`` does.
+It prints, per decode threshold (``--thresholds``: the task's ``threshold`` decode option,
+the moving probability above which a cell is moving), evidence kind, window and evidence
+threshold, the moving IoU, recall and false positives per scan; ``--taus ''`` prints only the
+ungated rows, an operating-point sweep. ``--points`` scores points as ``bevmtl-composite
+score`` does (every labelled point of frame t; points outside the grid are predicted static;
+IoU over the ``--movers`` sequences, false positives over all scans); otherwise BEV cells as
+the validation ``bev_iou`` does.
 
     .venv/bin/python scripts/free_space_gate.py CKPT data/synthetic 16,17,18,19
     .venv/bin/python scripts/free_space_gate.py CKPT data/real_composite 00,01,02,03,04,05,06,07 \\
@@ -149,7 +152,10 @@ def main() -> None:
     p.add_argument("--points", action="store_true", help="score points, not BEV cells")
     p.add_argument("--movers", default="", help="with --points: the sequences the IoU is over")
     p.add_argument("--windows", default="0,15", help="evidence windows k (cells; 0: component)")
-    p.add_argument("--taus", default="0.01,0.02,0.03,0.05", help="thresholds")
+    p.add_argument("--taus", default="0.01,0.02,0.03,0.05", help="evidence thresholds")
+    p.add_argument(
+        "--thresholds", default="0.5", help="decode thresholds (moving probability; 0.5: argmax)"
+    )
     p.add_argument("--instances", action="store_true", help="moving objects without evidence")
     args = p.parse_args()
     if args.instances:
@@ -168,11 +174,13 @@ def main() -> None:
     data = cfg.get("data", {})
     encoder = BEVEncoder(grid=grid, channels=data.get("channels", ("max_height",)))
     label_map = MotionLabelMap.default()
-    windows = [int(k) for k in args.windows.split(",")]
-    taus = [0.0] + [float(t) for t in args.taus.split(",")]
+    windows = [int(k) for k in args.windows.split(",") if k] or [0]
+    taus = [0.0] + [float(t) for t in args.taus.split(",") if t]
+    thresholds = [float(t) for t in args.thresholds.split(",")]
     movers = set(args.movers.split(",")) if args.movers else None
-    # (kind, k, tau) -> [TP, FP, FN, FP in the movers sequences, windows]
-    tally: dict[tuple[str, int, float], list[int]] = defaultdict(lambda: [0, 0, 0, 0, 0])
+    task = model.tasks["motion"]
+    # (threshold, kind, k, tau) -> [TP, FP, FN, FP in the movers sequences, windows]
+    tally: dict[tuple[float, str, int, float], list[int]] = defaultdict(lambda: [0, 0, 0, 0, 0])
     for name in args.sequences.split(","):
         seq = SemanticKITTISequence(args.root / "sequences" / name)
         for t in range(len(seq)):
@@ -180,13 +188,18 @@ def main() -> None:
             enc = encoder.encode_window(window, label_map)
             with torch.no_grad():
                 raw = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]
-            moving = model.tasks["motion"].decode(raw)["moving"][0].numpy()
             semantic = window.frames[0].semantic
             assert semantic is not None and enc.motion is not None, f"{name}: no labels"
-            counts = evidence_counts(window, grid, enc.cells)
-            for kind, (seen, points) in counts.items():
-                for k in windows:
-                    ev = component_evidence(moving, seen, points, k)
+            counts = evidence_counts(window, grid, enc.cells) if len(taus) > 1 else {}
+            for thr in thresholds:
+                task.set_decode_options({"threshold": thr})
+                moving = task.decode(raw)["moving"][0].numpy()
+                gates = [
+                    (kind, k, component_evidence(moving, seen, points, k))
+                    for kind, (seen, points) in counts.items()
+                    for k in windows
+                ] or [("one-way", windows[0], np.ones(moving.shape))]
+                for kind, k, ev in gates:
                     for tau in taus:
                         kept = moving & (ev >= tau) if tau > 0 else moving
                         if args.points:
@@ -198,7 +211,7 @@ def main() -> None:
                         else:
                             pred, truth = kept.reshape(-1), enc.motion.reshape(-1) == 1
                             labelled = enc.motion.reshape(-1) != IGNORE
-                        row = tally[(kind, k, tau)]
+                        row = tally[(thr, kind, k, tau)]
                         fp = int(np.count_nonzero(pred & ~truth & labelled))
                         row[0] += int(np.count_nonzero(pred & truth & labelled))
                         row[1] += fp
@@ -206,16 +219,16 @@ def main() -> None:
                         row[3] += fp if movers is None or name in movers else 0
                         row[4] += 1
     unit = "points" if args.points else "cells"
-    print(f"| evidence | window k | tau | moving IoU | recall | FP {unit} per scan |")
-    print("|---|---|---|---|---|---|")
-    for (kind, k, tau), (tp, fp, fn, fp_movers, scans) in sorted(tally.items()):
+    print(f"| threshold | evidence | window k | tau | moving IoU | recall | FP {unit} per scan |")
+    print("|---|---|---|---|---|---|---|")
+    for (thr, kind, k, tau), (tp, fp, fn, fp_movers, scans) in sorted(tally.items()):
         if tau == 0 and (kind, k) != ("one-way", windows[0]):
-            continue  # the ungated row once
+            continue  # the ungated row once per threshold
         label = "none (ungated)" if tau == 0 else kind
         iou = tp / max(tp + fp_movers + fn, 1)
         print(
-            f"| {label} | {k if tau else '-'} | {tau:g} | {iou:.3f} | {tp / max(tp + fn, 1):.3f}"
-            f" | {fp / max(scans, 1):.1f} |"
+            f"| {thr:g} | {label} | {k if tau else '-'} | {tau:g} | {iou:.3f} |"
+            f" {tp / max(tp + fn, 1):.3f} | {fp / max(scans, 1):.1f} |"
         )
 
 

@@ -33,6 +33,8 @@ Deployment and pictures use one decoding path, the torch-only ``decode``:
 * ``draw(decoded, sample)``: picture panels (and boxes) of one sample, its labels alone when
   ``decoded`` is None;
 * ``export_info()``: what a deployment manifest records of the task (classes, decode rule);
+* ``decode_options()`` / ``set_decode_options(options)``: the operating point of ``decode``
+  (thresholds), changeable after training; the manifest records it;
 * ``report_masks(decoded, batch, b)``: a binary per-frame confusion for the evaluation report.
 
 ``decoded`` there is one sample's slice of ``decode``'s output (``one_sample``).
@@ -242,6 +244,33 @@ class Task(nn.Module, abc.ABC):
     @abc.abstractmethod
     def decode(self, outputs: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """Predictions of a batch of raw outputs (torch only; the one decoding path)."""
+
+    def decode_options(self) -> dict[str, Any]:
+        """The settings of ``decode`` a user may change after training (an operating point: a
+        probability or score threshold), with their current values (default: none). Evaluation
+        (``decode.<task>.<name>=``), streaming inference (``--decode``) and the export manifest
+        read and apply them."""
+        return {}
+
+    def set_decode_options(self, options: Mapping[str, Any]) -> None:
+        """Change ``decode_options`` by name: each value is cast to the current value's type and
+        set as an attribute (a subclass validates it in a property setter). ``ValueError``, one
+        line naming the task's options, for an unknown name or a value that does not cast."""
+        known = self.decode_options()
+        for key, value in options.items():
+            if key not in known:
+                raise ValueError(
+                    f"{type(self).__name__} has no decode option {key!r}; it has "
+                    f"{sorted(known) or 'none'}"
+                )
+            kind = type(known[key])
+            try:
+                cast = kind(value)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"{type(self).__name__} decode option {key}={value!r}: not a {kind.__name__}"
+                ) from None
+            setattr(self, key, cast)
 
     # ------------------------------------------------------------------ metrics
 

@@ -419,6 +419,9 @@ class KeypointDetectionTask(Task):
             )
         return drawing
 
+    def decode_options(self) -> dict[str, Any]:
+        return {"score_threshold": self.score_threshold}
+
     def export_info(self) -> dict[str, Any]:
         return {
             "classes": list(self.classes),

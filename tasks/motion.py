@@ -27,6 +27,7 @@ evaluation and deployment. Nothing here imports Lightning or Hydra.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -237,6 +238,9 @@ class MotionSegTask(Task):
         use_backbone_encoder: pass the backbone's ``enc1..enc3`` to the head as the current
             frame's encoder features; ``"auto"``: when the model has a backbone with them.
         metrics_on_train: whether the training loop should update the ``train`` metrics.
+        threshold: a cell is moving when its softmax moving probability exceeds this, in
+            (0, 1); 0.5 is argmax. The operating point: a decode option (``decode_options``),
+            changeable after training, e.g. ``bevmtl-eval +decode.motion.threshold=0.8``.
 
     Metrics (``metric_set``): ``bev_iou``, ``bev_iou_skip_empty``, ``point_iou``,
     ``point_iou_in_grid`` (logged as ``<stage>/<task>/<name>``).
@@ -249,8 +253,10 @@ class MotionSegTask(Task):
         loss_weights: Mapping[str, float] | None = None,
         use_backbone_encoder: bool | str = "auto",
         metrics_on_train: bool = True,
+        threshold: float = 0.5,
     ) -> None:
         super().__init__(metrics_on_train)
+        self.threshold = threshold
         if use_backbone_encoder not in (True, False, "auto"):
             raise ValueError(
                 f"use_backbone_encoder must be true, false or auto, got {use_backbone_encoder!r}"
@@ -364,19 +370,38 @@ class MotionSegTask(Task):
             for key in ("point_iou", "point_iou_in_grid"):
                 metrics[key].update(moving, targets["point_cells"], targets["point_motion"])
 
+    @property
+    def threshold(self) -> float:
+        """The moving-probability threshold of ``decode``, in (0, 1)."""
+        return self._threshold
+
+    @threshold.setter
+    def threshold(self, value: float) -> None:
+        t = float(value)
+        if not 0.0 < t < 1.0:
+            raise ValueError(f"MotionSegTask.threshold must lie in (0, 1), got {value!r}")
+        self._threshold = t
+        # softmax over two classes: p_moving > t  <=>  l_moving - l_static > logit(t), exactly
+        self._margin = math.log(t / (1.0 - t))
+
+    def decode_options(self) -> dict[str, Any]:
+        return {"threshold": self.threshold}
+
     @torch.no_grad()
     def decode(self, outputs: Mapping[str, Tensor]) -> dict[str, Tensor]:
-        """``{"moving": (B, H, W) bool (argmax), "prob": (B, H, W) float moving probability}``."""
+        """``{"moving": (B, H, W) bool (moving probability > threshold; argmax at 0.5),
+        "prob": (B, H, W) float moving probability}``."""
         logits = outputs["logits"]
         if logits.ndim != 4 or logits.shape[1] != 2:
             raise ValueError(f"expected logits (B, 2, H, W), got {tuple(logits.shape)}")
-        # moving iff its logit beats static's: argmax's decision (ties go to static, the first
-        # index) without argmax's strided reduction over a 2-long axis (24 ms vs 0.3 ms at
-        # 480 x 320 on one core)
-        return {
-            "moving": logits[:, MOVING] > logits[:, STATIC],
-            "prob": logits.float().softmax(dim=1)[:, MOVING],
-        }
+        # moving iff its logit beats static's by logit(threshold): at 0.5 argmax's decision
+        # (ties go to static, the first index) without argmax's strided reduction over a 2-long
+        # axis (24 ms vs 0.3 ms at 480 x 320 on one core)
+        if self._margin == 0.0:
+            moving = logits[:, MOVING] > logits[:, STATIC]
+        else:
+            moving = (logits[:, MOVING].float() - logits[:, STATIC].float()) > self._margin
+        return {"moving": moving, "prob": logits.float().softmax(dim=1)[:, MOVING]}
 
     def set_class_frequencies(self, freqs: Sequence[float]) -> None:
         """Pass ``[f_static, f_moving]`` to every loss that derives weights from frequencies."""
@@ -445,6 +470,9 @@ class MotionSegTask(Task):
     def export_info(self) -> dict[str, Any]:
         return {
             "classes": ["static", "moving"],
-            "decode": "argmax over logits (static, moving) per cell; points take their cell's",
+            "decode": (
+                "moving where logit_moving - logit_static > ln(t / (1 - t)) per cell, t = "
+                "decode_options.threshold (0.5: argmax); points take their cell's"
+            ),
             "point_labels": {"static": RAW_STATIC, "moving": RAW_MOVING},
         }

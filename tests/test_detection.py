@@ -137,6 +137,10 @@ def test_targets_encode_then_decode_give_back_the_boxes() -> None:
             dyaw = math.remainder(float(pred[6]) - box[6], 2 * math.pi)
             assert abs(dyaw) < 2 * math.pi / 8  # within one bin (here exact)
             assert abs(dyaw) < 1e-4
+    # the score threshold is a decode option: above every peak's score nothing is valid
+    assert task.decode_options() == {"score_threshold": 0.5}
+    task.set_decode_options({"score_threshold": "1.01"})
+    assert not task.decode(_perfect_outputs(task, targets))["valid"].any()
 
 
 def test_objects_outside_the_grid_are_not_targets() -> None:

@@ -49,7 +49,14 @@ def _batch_predictions(datamodule: Any, ckpt: Path) -> list[dict[str, Any]]:
             raw = model({"bev": sample["bev"][None]})["motion"]
         moving = task.decode(raw)["moving"][0]
         flags = points_from_cells(moving, sample["point_cells"]).numpy()
-        out.append({"logits": raw["logits"][0].numpy(), "mask": moving.numpy(), "flags": flags})
+        out.append(
+            {
+                "logits": raw["logits"][0].numpy(),
+                "mask": moving.numpy(),
+                "flags": flags,
+                "cells": sample["point_cells"].numpy(),
+            }
+        )
     return out
 
 
@@ -144,3 +151,56 @@ def test_infer_cli_writes_official_labels(
         q, _ = read_label(tmp_path / "b" / "sequences" / "01" / "predictions" / name)
         assert set(np.unique(q)) <= {RAW_STATIC, RAW_MOVING} and len(q) == len(sem)
         assert (q == sem).mean() >= 0.97
+
+
+def test_infer_cli_decode_option_moves_the_operating_point(
+    tiny_root: Path, ckpt: Path, tiny_datamodule: Any, tmp_path: Path, capsys: Any
+) -> None:
+    """``--decode motion.threshold=t``: a point is moving where its cell's moving probability
+    exceeds t, computed here from the batch logits; t is the 90th percentile of those
+    probabilities, so the predictions differ from the default's."""
+    from bevmtl.cli.infer import main
+
+    seq_dir = tiny_root / "sequences" / "01"
+    batch = _batch_predictions(tiny_datamodule(tiny_root), ckpt)
+    diff = [(b["logits"][1] - b["logits"][0]).astype(np.float64) for b in batch]
+    t = float(np.quantile(1.0 / (1.0 + np.exp(-np.concatenate([d.ravel() for d in diff]))), 0.9))
+    assert abs(t - 0.5) > 1e-3
+    args = ["--ckpt", str(ckpt), "--sequence", str(seq_dir), "--out", str(tmp_path / "a")]
+    assert main([*args, "--decode", f"motion.threshold={t!r}"]) == 0
+    seq = SemanticKITTISequence(seq_dir)
+    changed = 0
+    for i, (ref, d) in enumerate(zip(batch, diff, strict=True)):
+        cells = ref["cells"]
+        mask = d.ravel() > np.log(t / (1.0 - t))
+        expected = np.where(cells >= 0, mask[np.maximum(cells, 0)], False)
+        name = f"{seq.frame_ids[i]:06d}.label"
+        sem, _ = read_label(tmp_path / "a" / "sequences" / "01" / "predictions" / name)
+        np.testing.assert_array_equal(sem, np.where(expected, RAW_MOVING, RAW_STATIC))
+        changed += int(np.count_nonzero(expected != ref["flags"]))
+    assert changed > 0
+    capsys.readouterr()
+    for bad, message in (
+        ("motion.threshold", "--decode takes TASK.OPTION=VALUE"),
+        ("motion.thresh=0.3", "--decode: MotionSegTask has no decode option 'thresh'"),
+        ("motion.threshold=2", "--decode: MotionSegTask.threshold must lie in (0, 1)"),
+    ):
+        with pytest.raises(SystemExit) as exc:
+            main([*args, "--decode", bad])
+        assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_from_export_applies_the_manifest_operating_point(export_dir: Path, tmp_path: Path) -> None:
+    """The manifest records each task's decode options; ``from_export`` applies them."""
+    import json
+    import shutil
+
+    from bevmtl.infer import StreamingSegmenter
+
+    assert StreamingSegmenter.from_export(export_dir).tasks["motion"].threshold == 0.5
+    copy = Path(shutil.copytree(export_dir, tmp_path / "export"))
+    manifest = json.loads((copy / "manifest.json").read_text(encoding="utf-8"))
+    assert manifest["tasks"]["motion"]["decode_options"] == {"threshold": 0.5}
+    manifest["tasks"]["motion"]["decode_options"] = {"threshold": 0.85}
+    (copy / "manifest.json").write_text(json.dumps(manifest), encoding="utf-8")
+    assert StreamingSegmenter.from_export(copy).tasks["motion"].threshold == 0.85

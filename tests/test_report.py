@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import torch
 
+from bevmtl.errors import ConfigError
 from bevmtl.report import (
     REPORT_FILES,
     FrameStats,
@@ -177,3 +178,16 @@ def test_eval_writes_report_consistent_with_bev_iou(
     tp, fp, fn = (sum(int(r[k]) for r in rows) for k in ("tp", "fp", "fn"))
     assert tp + fp + fn > 0
     assert tp / (tp + fp + fn) == pytest.approx(metrics["val/motion/bev_iou"], abs=1e-6)
+
+    # another operating point: a higher threshold predicts a subset of the cells
+    ev.decode = {"motion": {"threshold": 0.99}}
+    ev.paths.output_dir = str(tmp_path / "eval99")
+    evaluate(ev)
+    with open(tmp_path / "eval99" / "plots" / "per_frame.csv", newline="") as f:
+        rows99 = list(csv.DictReader(f))
+    for r, r99 in zip(rows, rows99, strict=True):
+        assert int(r99["tp"]) <= int(r["tp"]) and int(r99["fp"]) <= int(r["fp"])
+        assert int(r99["tp"]) + int(r99["fn"]) == int(r["tp"]) + int(r["fn"])
+    ev.decode = {"motion": {"thresh": 0.9}}
+    with pytest.raises(ConfigError, match=r"decode: MotionSegTask has no decode option 'thresh'"):
+        evaluate(ev)

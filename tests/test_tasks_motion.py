@@ -296,6 +296,57 @@ def test_decode_matches_argmax_on_random_logits_with_ties():
     assert torch.equal(out["moving"], logits.argmax(dim=1) == 1)
 
 
+def test_decode_threshold_cuts_the_moving_probability():
+    # moving probabilities 0.75, 1 / (1 + e^2) = 0.119 and 0.5 (the logits of the first test)
+    logits = torch.tensor([[[[0.0, 2.0, 0.0]], [[math.log(3.0), 0.0, 0.0]]]])
+    cases = ((0.1, [True, True, True]), (0.7, [True, False, False]), (0.750001, [False] * 3))
+    for t, expected in cases:
+        out = MotionSegTask(StandInHead(), threshold=t).decode({"logits": logits})
+        assert out["moving"].flatten().tolist() == expected, t
+    gen = torch.Generator().manual_seed(1)
+    rand = torch.randn(2, 2, 17, 23, generator=gen) * 3
+    prob = rand.double().softmax(dim=1)[:, 1]
+    for t in (0.2, 0.8, 0.97):
+        moving = MotionSegTask(StandInHead(), threshold=t).decode({"logits": rand})["moving"]
+        clear = (prob - t).abs() > 1e-6  # away from the float32 boundary
+        assert torch.equal(moving[clear], (prob > t)[clear])
+        assert 0 < int(moving.sum()) < moving.numel()
+
+
+def test_decode_options_cast_validate_and_name_the_choices():
+    from omegaconf import OmegaConf
+
+    from bevmtl.checkpoint import apply_decode_options
+    from bevmtl.errors import ConfigError
+    from bevmtl.models.multitask import MultiTaskModel
+
+    task = MotionSegTask(StandInHead())
+    assert task.decode_options() == {"threshold": 0.5}
+    task.set_decode_options({"threshold": "0.8"})  # a command line gives strings
+    assert task.threshold == 0.8 and task.decode_options() == {"threshold": 0.8}
+    with pytest.raises(ValueError, match=r"no decode option 'thresh'; it has \['threshold'\]"):
+        task.set_decode_options({"thresh": 0.3})
+    with pytest.raises(ValueError, match="threshold='high': not a float"):
+        task.set_decode_options({"threshold": "high"})
+    for bad in (0.0, 1.0, -0.2, float("nan")):
+        with pytest.raises(ValueError, match=r"must lie in \(0, 1\)"):
+            task.set_decode_options({"threshold": bad})
+    assert task.threshold == 0.8  # the refusals changed nothing
+    with pytest.raises(ValueError, match=r"must lie in \(0, 1\)"):
+        MotionSegTask(StandInHead(), threshold=1.5)
+
+    model = MultiTaskModel({"motion": MotionSegTask(StandInHead())})
+    apply_decode_options(model, OmegaConf.create({"motion": {"threshold": 0.9}}), "decode")
+    assert model.tasks["motion"].threshold == 0.9
+    apply_decode_options(model, OmegaConf.create({}), "decode")  # nothing to change
+    apply_decode_options(model, None, "decode")
+    assert model.tasks["motion"].threshold == 0.9
+    with pytest.raises(ConfigError, match=r"^decode: no task 'moton'; the model has \['motion'\]"):
+        apply_decode_options(model, {"moton": {"threshold": 0.9}}, "decode")
+    with pytest.raises(ConfigError, match=r"^--decode: expected task -> \{option: value\}"):
+        apply_decode_options(model, {"motion": 0.9}, "--decode")
+
+
 def test_metric_collections_per_stage_and_logged_names():
     task = MotionSegTask(StandInHead())
     assert list(task.metrics) == ["train", "val", "test"] and "train" in task.metrics

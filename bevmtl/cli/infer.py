@@ -197,6 +197,14 @@ def _parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--limit", type=int, default=None, help="only the first N scans")
     ap.add_argument(
+        "--decode",
+        action="append",
+        default=[],
+        metavar="TASK.OPTION=VALUE",
+        help="change a task's decode option, its operating point (repeatable), e.g. "
+        "TASK.threshold=0.8; each task lists its own (Task.decode_options)",
+    )
+    ap.add_argument(
         "--on-error",
         choices=("stop", "skip"),
         default="stop",
@@ -212,6 +220,13 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.limit is not None and args.limit < 0:
         ap.error(f"--limit must be >= 0, got {args.limit}")
+    decode: dict[str, dict[str, str]] = {}
+    for item in args.decode:
+        key, eq, value = item.partition("=")
+        task, dot, option = key.partition(".")
+        if not (eq and dot and task and option and value):
+            ap.error(f"--decode takes TASK.OPTION=VALUE, got {item!r}")
+        decode.setdefault(task, {})[option] = value
     summary = None
     if args.out is not None:
         summary = _Summary(
@@ -242,6 +257,9 @@ def main(argv: list[str] | None = None) -> int:
         if args.on_error == "stop":
             _check_scan_files(seq, n)
         seg, what = _segmenter(args)
+        from bevmtl.checkpoint import apply_decode_options
+
+        apply_decode_options(seg.model, decode, "--decode")
         if summary is not None:
             summary.data["runtime"] = what
         stages: dict[str, list[float]] = {"read": [], "write": [], "total": []}

@@ -123,12 +123,17 @@ class ExportResult:
 
 
 def _task_records(model: MultiTaskModel, io: GraphIO) -> dict[str, dict[str, Any]]:
-    """Per task, what the manifest records: its graph outputs (key -> output name) and its
-    ``Task.export_info()`` (classes, decode rule, ...)."""
+    """Per task, what the manifest records: its graph outputs (key -> output name), its
+    ``Task.export_info()`` (classes, decode rule, ...) and its ``decode_options()`` in effect
+    (the operating point ``StreamingPredictor.from_export`` applies)."""
     records: dict[str, dict[str, Any]] = {}
     for name, task in model.named_tasks():
         outputs = {s.key: s.name for s in io.outputs if s.task == name}
-        records[name] = {"outputs": outputs, **task.export_info()}
+        records[name] = {
+            "outputs": outputs,
+            **task.export_info(),
+            "decode_options": task.decode_options(),
+        }
     return records
 
 

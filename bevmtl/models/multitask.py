@@ -58,6 +58,15 @@ class MultiTaskModel(nn.Module):
         for name, task in self.tasks.items():
             yield name, cast("Task", task)
 
+    def set_decode_options(self, options: Mapping[str, Mapping[str, Any]]) -> None:
+        """Per task name, decode options to change (``Task.set_decode_options``: thresholds,
+        the operating point). ``ValueError`` (one line) for a name that is no task of the model,
+        or an option its task does not have."""
+        for name, opts in options.items():
+            if name not in self.tasks:
+                raise ValueError(f"no task {name!r}; the model has {sorted(self.tasks)}")
+            dict(self.named_tasks())[name].set_decode_options(opts)
+
     def data_requests(self) -> list[Any]:
         """Every task's ``DataRequest`` (``Task.data_request``), for ``BEVDataModule.request``."""
         return [task.data_request() for _, task in self.named_tasks()]

@@ -16,7 +16,7 @@ loss_weights: null
 min_radius: 1
 gaussian_overlap: 0.1
 top_k: 50
-score_threshold: 0.1
+score_threshold: 0.1   # a decode option: +decode.detection.score_threshold=0.3 at eval/export
 nms_kernel: 3
 feature_key: out
 center_thresholds: [0.5, 1.0, 2.0, 4.0]

@@ -28,3 +28,7 @@ loss_weights: null
 # auto: the backbone's enc1..enc3 are the current frame's encoder when there is a backbone
 use_backbone_encoder: auto
 metrics_on_train: true
+# operating point: moving where the softmax moving probability exceeds it (0.5: argmax); a decode
+# option, changeable after training (bevmtl-eval / bevmtl-export +decode.motion.threshold=0.8,
+# bevmtl-infer --decode motion.threshold=0.8)
+threshold: 0.5
