@@ -106,7 +106,9 @@ def test_bad_config_values_name_the_field(field: str, value: object) -> None:
 def test_default_config_is_valid_and_plain() -> None:
     cfg = SynthConfig()
     d = cfg.to_dict()
-    assert all(isinstance(v, int | float | str) for v in d.values())
+    # JSON/YAML scalars; None where a field defers to another (parked_clearance)
+    assert all(isinstance(v, int | float | str | None) for v in d.values())
+    assert [k for k, v in d.items() if v is None] == ["parked_clearance"]
     assert SynthConfig(**d) == cfg
 
 
