@@ -381,8 +381,6 @@ class MotionSegTask(Task):
         if not 0.0 < t < 1.0:
             raise ValueError(f"MotionSegTask.threshold must lie in (0, 1), got {value!r}")
         self._threshold = t
-        # softmax over two classes: p_moving > t  <=>  l_moving - l_static > logit(t), exactly
-        self._margin = math.log(t / (1.0 - t))
 
     def decode_options(self) -> dict[str, Any]:
         return {"threshold": self.threshold}
@@ -394,13 +392,14 @@ class MotionSegTask(Task):
         logits = outputs["logits"]
         if logits.ndim != 4 or logits.shape[1] != 2:
             raise ValueError(f"expected logits (B, 2, H, W), got {tuple(logits.shape)}")
-        # moving iff its logit beats static's by logit(threshold): at 0.5 argmax's decision
-        # (ties go to static, the first index) without argmax's strided reduction over a 2-long
-        # axis (24 ms vs 0.3 ms at 480 x 320 on one core)
-        if self._margin == 0.0:
+        # softmax over two classes: p_moving > t  <=>  l_moving - l_static > ln(t / (1 - t)).
+        # At 0.5 that is argmax's decision (ties go to static, the first index) without argmax's
+        # strided reduction over a 2-long axis (24 ms vs 0.3 ms at 480 x 320 on one core)
+        margin = math.log(self.threshold / (1.0 - self.threshold))
+        if margin == 0.0:
             moving = logits[:, MOVING] > logits[:, STATIC]
         else:
-            moving = (logits[:, MOVING].float() - logits[:, STATIC].float()) > self._margin
+            moving = (logits[:, MOVING].float() - logits[:, STATIC].float()) > margin
         return {"moving": moving, "prob": logits.float().softmax(dim=1)[:, MOVING]}
 
     def set_class_frequencies(self, freqs: Sequence[float]) -> None:

@@ -65,7 +65,7 @@ class MultiTaskModel(nn.Module):
         for name, opts in options.items():
             if name not in self.tasks:
                 raise ValueError(f"no task {name!r}; the model has {sorted(self.tasks)}")
-            dict(self.named_tasks())[name].set_decode_options(opts)
+            cast("Task", self.tasks[name]).set_decode_options(opts)
 
     def data_requests(self) -> list[Any]:
         """Every task's ``DataRequest`` (``Task.data_request``), for ``BEVDataModule.request``."""

@@ -263,24 +263,20 @@ class SynthConfig:
             "street_trees": (0.0, 1.0),
             "hedge_share": (0.0, 1.0),
             "car_clearance": (0.0, 50.0),
+            "parked_clearance": (0.0, 50.0),
             "verge_shrubs": (0.0, 1.0),
         }
+        nullable = {"parked_clearance"}  # None: defer to another field
         for name, (lo, hi) in floats.items():
             value = getattr(self, name)
+            if value is None and name in nullable:
+                continue
             ok = isinstance(value, int | float | np.number) and not isinstance(value, bool)
             if not ok or not math.isfinite(float(value)) or not lo <= float(value) <= hi:
+                kind = "null or a number" if name in nullable else "a number"
                 raise ValueError(
-                    f"SynthConfig.{name} must be a number in [{lo}, {hi}], got {value!r}"
+                    f"SynthConfig.{name} must be {kind} in [{lo}, {hi}], got {value!r}"
                 )
-        pc = self.parked_clearance
-        if pc is not None and (
-            isinstance(pc, bool)
-            or not isinstance(pc, int | float | np.number)
-            or not 0.0 <= float(pc) <= 50.0
-        ):
-            raise ValueError(
-                f"SynthConfig.parked_clearance must be null or a number in [0, 50], got {pc!r}"
-            )
         if self.fov_down_deg >= self.fov_up_deg:
             raise ValueError(
                 f"SynthConfig.fov_down_deg ({self.fov_down_deg}) must be below fov_up_deg "
