@@ -18,6 +18,7 @@ from bevmtl.data.augment import (
     Compose,
     CutPasteMotion,
     FrozenWindow,
+    PastOcclusion,
     RandomFlip,
     RandomPointDropout,
     RandomRotation,
@@ -318,6 +319,132 @@ def test_frozen_window_probability_and_parameters() -> None:
         FrozenWindow(pose_noise=-0.1)
     with pytest.raises(ValueError, match=r"FrozenWindow\.p"):
         FrozenWindow(p=2.0)
+
+
+# ----------------------------------------------------------------------------- past occlusion
+
+MOVING_PERSON = 254
+#: wall points at x = 10 m of the occlusion window: y [m] (at z = -1.5 and z = +0.5 m)
+WALL_Y = (0.0, 1.9, 2.1, 2.3, 3.0)
+
+
+def _occlusion_window() -> Window:
+    """Sensors at x = 0, -1, -2 m (frame t, z = 0); scan t holds one eligible point, the wall's
+    (10, 0, -1) building point; every past scan holds the wall, a moving person at (10, 0.1, -1)
+    and a road point at (8, 0, -1.73)."""
+    wall = [(10.0, y, z) for z in (-1.5, 0.5) for y in WALL_Y]
+    past_xyz = [*wall, (10.0, 0.1, -1.0), (8.0, 0.0, -1.73)]
+    past_sem = [BUILDING] * len(wall) + [MOVING_PERSON, ROAD]
+
+    def frame(xyz: list[tuple[float, float, float]], sem: list[int]) -> Frame:
+        pts = np.column_stack([np.array(xyz), np.full(len(xyz), 0.5)]).astype(np.float32)
+        inst = np.arange(len(xyz), dtype=np.uint16)  # one id per point: rows stay traceable
+        return Frame(pts, np.array(sem, dtype=np.uint16), inst)
+
+    current = frame([(10.0, 0.0, -1.0), (10.0, 0.1, -1.0), (5.0, 0.0, -1.73)],
+                    [BUILDING, MOVING_PERSON, ROAD])  # fmt: skip
+    return Window(
+        sequence="00",
+        frame_ids=(2, 1, 0),
+        frames=(current, frame(past_xyz, past_sem), frame(past_xyz, past_sem)),
+        poses=np.tile(np.eye(4), (3, 1, 1)),
+        padded=(False, False, False),
+        origins=np.array([[0.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [-2.0, 0.0, 0.0]]),
+    )
+
+
+def test_past_occlusion_shadow_by_hand() -> None:
+    # a slab 2 m wide at (4, 0), top at z = -0.5, seen from sensors at x = -2 and -1 m:
+    # half-angles atan(1/6) and atan(1/5), so at x = 10 m (12 and 11 m away) it hides |y| <= 2
+    # and |y| <= 2.2; of the two heights only z = -1.5 lies below the line over its top
+    slabs, tops = np.array([[4.0, 0.0, 2.0]]), np.array([-0.5])
+    wall = np.array([(10.0, y, z) for z in (-1.5, 0.5) for y in WALL_Y], dtype=np.float32)
+    near = np.array([[3.0, 0.0, -1.5]], dtype=np.float32)  # in front of the slab: never hidden
+    for sensor, hidden_y in (((-2.0, 0, 0), (0.0, 1.9)), ((-1.0, 0, 0), (0.0, 1.9, 2.1))):
+        got = PastOcclusion.shadowed(np.vstack([wall, near]), np.array(sensor), slabs, tops)
+        expected = [z == -1.5 and y in hidden_y for z in (-1.5, 0.5) for y in WALL_Y] + [False]
+        assert got.tolist() == expected
+    # the line from the sensor at x = -2 (z = 0) over the top, 6 m away at z = -0.5, is at
+    # z = -1.0 12 m away (x = 10): a point just above it stays, one just below goes
+    probe = np.array([[10.0, 0.0, -0.99], [10.0, 0.0, -1.01]], dtype=np.float32)
+    assert PastOcclusion.shadowed(probe, np.array([-2.0, 0, 0]), slabs, tops).tolist() == [
+        False,
+        True,
+    ]
+
+
+def test_past_occlusion_hides_static_points_of_past_scans_only() -> None:
+    # one eligible point and fixed draws: the slab is halfway from the oldest sensor (-2, 0) to
+    # (10, 0), at (4, 0), 2 m wide, its top 1.23 m above the ground 1.73 m below the sensor
+    transform = PastOcclusion(
+        p=1.0, max_occluders=1, width=(2.0, 2.0), height=(1.23, 1.23), fraction=(0.5, 0.5)
+    )
+    window = _occlusion_window()
+    out = transform.apply(window, np.random.default_rng(0))
+    assert out.frames[0] is window.frames[0]  # scan t as it was
+    for k, hidden_y in ((1, (0.0, 1.9, 2.1)), (2, (0.0, 1.9))):
+        before, after = window.frames[k], out.frames[k]
+        assert before.instance is not None and after.instance is not None
+        assert after.semantic is not None
+        gone = sorted(set(before.instance.tolist()) - set(after.instance.tolist()))
+        # rows: the wall at z = -1.5 first (one per WALL_Y), ..., the road point last
+        expected = [WALL_Y.index(y) for y in hidden_y] + [len(before.points) - 1]
+        assert gone == expected  # the low wall points in the shadow and the road point
+        # the moving person in the shadow stays, and every label stays with its point
+        assert MOVING_PERSON in after.semantic.tolist()
+        rows = after.instance.astype(np.int64)
+        np.testing.assert_array_equal(after.points, before.points[rows])
+        np.testing.assert_array_equal(after.semantic, before.semantic[rows])  # type: ignore[index]
+    # the same draws give the same window
+    again = transform.apply(window, np.random.default_rng(0))
+    for a, b in zip(out.frames, again.frames, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_past_occlusion_invariants_on_a_scene() -> None:
+    window = replace(_moving_window(), frames=(*_moving_window().frames[:2], _frame()))
+    transform = PastOcclusion(p=1.0, max_occluders=3, x_range=(0.0, 30.0), y_range=(-15.0, 15.0))
+    removed = 0
+    for seed in range(10):
+        out = transform.apply(window, np.random.default_rng(seed))
+        assert out.frames[0] is window.frames[0]
+        for before, after in zip(window.frames[1:], out.frames[1:], strict=True):
+            assert before.semantic is not None and after.semantic is not None
+            removed += len(before.points) - len(after.points)
+            # moving points are never removed
+            assert np.count_nonzero(after.semantic == MOVING_CAR) == np.count_nonzero(
+                before.semantic == MOVING_CAR
+            )
+            assert len(after.semantic) == len(after.points) == len(after.instance)  # type: ignore[arg-type]
+    assert removed > 0
+
+
+def test_past_occlusion_leaves_what_it_cannot_label_alone() -> None:
+    window = _occlusion_window()
+    unlabelled = replace(window, frames=(replace(window.frames[0], semantic=None),
+                                         *window.frames[1:]))  # fmt: skip
+    transform = PastOcclusion(p=1.0)
+    assert transform.apply(unlabelled, np.random.default_rng(0)) is unlabelled
+    outside = PastOcclusion(p=1.0, x_range=(20.0, 30.0))  # no eligible point in the area
+    assert outside.apply(window, np.random.default_rng(0)) is window
+    # a padded past scan that repeats scan t stays scan t
+    padded = replace(window, frames=(window.frames[0],) * 3, padded=(False, True, True))
+    out = PastOcclusion(p=1.0, fraction=(0.5, 0.5)).apply(padded, np.random.default_rng(0))
+    assert all(f is window.frames[0] for f in out.frames)
+    assert PastOcclusion(p=0.0)(window, np.random.default_rng(0)) is window
+
+
+def test_past_occlusion_parameters_name_the_field() -> None:
+    with pytest.raises(ValueError, match=r"PastOcclusion\.width"):
+        PastOcclusion(width=(3.0, 1.0))
+    with pytest.raises(ValueError, match=r"PastOcclusion\.height"):
+        PastOcclusion(height=(0.0, 1.0))
+    with pytest.raises(ValueError, match=r"PastOcclusion\.fraction"):
+        PastOcclusion(fraction=(0.5, 1.0))
+    with pytest.raises(ValueError, match=r"PastOcclusion\.max_occluders"):
+        PastOcclusion(max_occluders=0)
+    with pytest.raises(ValueError, match=r"PastOcclusion\.p"):
+        PastOcclusion(p=-0.1)
 
 
 # ----------------------------------------------------------------------------- geometry

@@ -21,6 +21,10 @@ should learn to tell a parked car from a moving one beside it); ``keep_original=
 it instead. Placements whose copy would land on occupied, non-ground BEV cells (the original car,
 buildings, other objects, earlier copies) or on the ego vehicle in any frame are rejected and
 redrawn.
+
+``PastOcclusion`` makes the hard negatives of a car driving past: static structure that scan t
+sees and the earlier scans did not (their rays stopped at something nearer), by removing the
+static points in the shadows of unseen slabs from the past scans only; labels never change.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ __all__ = [
     "Compose",
     "CutPasteMotion",
     "FrozenWindow",
+    "PastOcclusion",
     "RandomFlip",
     "RandomPointDropout",
     "RandomRotation",
@@ -304,6 +309,149 @@ class FrozenWindow(WindowTransform):
         origins = np.repeat(window.sensor_origins()[:1], window.num_frames, axis=0)
         poses = np.tile(np.eye(4), (window.num_frames, 1, 1))
         return replace(window, frames=tuple(frames), boxes=boxes, origins=origins, poses=poses)
+
+
+class PastOcclusion(WindowTransform):
+    """Static structure that scan t sees and the earlier scans did not: the occlusion changes of
+    a car driving past, as hard negatives.
+
+    On real streets most false motion sits on static objects whose visible part grows as the car
+    passes (a van beside the lane, a hedge behind a parked car): cells that only scan t
+    occupies, yet nothing moved; the earlier scans' rays were stopped short of them, so the
+    ``free_space`` test finds no evidence there. A ray-cast synthetic street has few such
+    reveals. This transform makes them: it places ``n`` (uniform in ``[1, max_occluders]``)
+    occluders that only the past scans see, and removes from each past scan ``k >= 1`` the
+    static points in the occluder's shadow as seen from that scan's own sensor. Scan t and every
+    moving point are left as they are, so every label stays right: the revealed points are
+    static, and a mover keeps its evidence.
+
+    An occluder is a vertical slab ``w`` metres wide (uniform in ``width``) facing the sensor,
+    whose top is ``h`` metres above the ground (uniform in ``height``; the ground lies
+    ``sensor_height`` below scan t's sensor). It stands on the ray from the oldest scan's sensor
+    to a random static non-ground point ``P`` of scan t (inside ``x_range`` x ``y_range``, the
+    BEV grid), at a share ``f`` (uniform in ``fraction``) of the way, so ``P``'s surroundings are
+    hidden from the oldest scan and less and less from the newer ones, as they are when a car
+    drives past. A point of scan k is in the shadow when its azimuth from sensor k lies within
+    the slab's half-angle ``atan(w / 2 / r)`` (``r`` the slab's horizontal distance from sensor
+    k), it is farther than ``r``, and it lies below the line from sensor k over the slab's top.
+    The occluder itself has no points (something that has gone by scan t, or is not rendered);
+    the bins it would fill read as no return, which the ``free_space`` test counts as unknown,
+    as it counts a return from the occluder.
+
+    Coordinates: frame t (``Compose`` compensates first), metres; each scan's sensor from
+    ``Window.sensor_origins``. Moving is the default motion rule (raw ids 251..259). A window
+    whose scan t is unlabelled, or has no eligible point, is returned as it is; padded past
+    scans that repeat scan t stay scan t.
+
+    Args:
+        p: probability of applying it to a window.
+        max_occluders: the most occluders per window (>= 1).
+        width: ``[low, high]`` slab width [m].
+        height: ``[low, high]`` height of the slab's top above the ground [m].
+        fraction: ``[low, high]`` in ``(0, 1)``: where on the ray from the oldest sensor to
+            ``P`` the slab stands.
+        sensor_height: height of the sensor above the ground [m] (HDL-64E on KITTI: 1.73).
+        ground_ids: raw ids of ground classes, never chosen as ``P`` (they are shadowed).
+        x_range, y_range: optional area [m] of frame t that ``P`` lies in.
+    """
+
+    def __init__(
+        self,
+        p: float = 0.5,
+        max_occluders: int = 3,
+        width: Sequence[float] = (0.5, 3.0),
+        height: Sequence[float] = (0.5, 2.5),
+        fraction: Sequence[float] = (0.3, 0.8),
+        sensor_height: float = 1.73,
+        ground_ids: Sequence[int] = GROUND_IDS,
+        x_range: Sequence[float] | None = None,
+        y_range: Sequence[float] | None = None,
+    ) -> None:
+        if max_occluders < 1:
+            raise ValueError(f"PastOcclusion.max_occluders must be >= 1, got {max_occluders}")
+        for name, pair in (("width", width), ("height", height)):
+            if len(pair) != 2 or not 0.0 < pair[0] <= pair[1]:
+                raise ValueError(f"PastOcclusion.{name} must be [low, high] > 0 m, got {pair}")
+        if len(fraction) != 2 or not 0.0 < fraction[0] <= fraction[1] < 1.0:
+            raise ValueError(
+                f"PastOcclusion.fraction must be [low, high] in (0, 1), got {list(fraction)}"
+            )
+        if sensor_height <= 0:
+            raise ValueError(f"PastOcclusion.sensor_height must be > 0 m, got {sensor_height}")
+        self.p = _check_probability("PastOcclusion", p)
+        self.max_occluders = int(max_occluders)
+        self.width = (float(width[0]), float(width[1]))
+        self.height = (float(height[0]), float(height[1]))
+        self.fraction = (float(fraction[0]), float(fraction[1]))
+        self.sensor_height = float(sensor_height)
+        self.ground_ids = tuple(int(g) for g in ground_ids)
+        self.x_range = None if x_range is None else (float(x_range[0]), float(x_range[1]))
+        self.y_range = None if y_range is None else (float(y_range[0]), float(y_range[1]))
+        self._ground = np.zeros(1 << 16, dtype=bool)
+        self._ground[list(self.ground_ids)] = True
+
+    def _targets(self, frame: Frame) -> npt.NDArray[np.int64]:
+        """Rows of ``frame`` that may be ``P``: static, not ground, inside the area."""
+        assert frame.semantic is not None
+        ok = ~self._ground[frame.semantic] & (_DEFAULT_MAP.motion(frame.semantic) != MOVING)
+        for axis, bounds in ((0, self.x_range), (1, self.y_range)):
+            if bounds is not None:
+                c = frame.points[:, axis]
+                ok &= (c >= bounds[0]) & (c < bounds[1])
+        return np.flatnonzero(ok)
+
+    @staticmethod
+    def shadowed(points: F32, sensor: F64, slabs: F64, tops: F64) -> npt.NDArray[np.bool_]:
+        """``(N,) bool``: which of ``points`` (``(N, >=3)`` x, y, z [m]) the slabs hide from a
+        sensor at ``sensor`` (``(3,)`` [m]); ``slabs`` ``(n, 3)`` centre x, y and width [m],
+        ``tops`` ``(n,)`` z of each slab's top [m], all in the points' frame."""
+        d = points[:, :3].astype(np.float64) - sensor
+        dist = np.hypot(d[:, 0], d[:, 1])
+        azimuth = np.arctan2(d[:, 1], d[:, 0])
+        hidden = np.zeros(len(points), dtype=bool)
+        for (cx, cy, w), top in zip(slabs, tops, strict=True):
+            r = math.hypot(cx - sensor[0], cy - sensor[1])
+            if r <= 0.5 * w:  # the sensor stands in the slab: no defined shadow
+                continue
+            half = math.atan(0.5 * w / r)
+            centre = math.atan2(cy - sensor[1], cx - sensor[0])
+            inside = np.abs(_wrap(azimuth - centre)) <= half
+            # below the line from the sensor over the top: z - z_s < (top - z_s) * dist / r
+            hidden |= inside & (dist > r) & (d[:, 2] * r < (top - sensor[2]) * dist)
+        return hidden
+
+    def apply(self, window: Window, rng: np.random.Generator) -> Window:
+        current = window.frames[0]
+        if current.semantic is None or window.num_frames < 2:
+            return window
+        rows = self._targets(current)
+        if not len(rows):
+            return window
+        n = int(rng.integers(1, self.max_occluders + 1))
+        origins = window.sensor_origins()  # (T, 3) [m], frame t
+        target = current.points[rng.choice(rows, size=n), :2].astype(np.float64)  # (n, 2)
+        far = origins[-1, :2]
+        share = rng.uniform(*self.fraction, n)[:, None]
+        slabs = np.column_stack([far + share * (target - far), rng.uniform(*self.width, n)])
+        tops = origins[0, 2] - self.sensor_height + rng.uniform(*self.height, n)
+
+        def hide(frame: Frame, k: int) -> Frame:
+            if k == 0:
+                return frame
+            hidden = self.shadowed(frame.points, origins[k], slabs, tops)
+            if frame.semantic is not None:
+                hidden &= _DEFAULT_MAP.motion(frame.semantic) != MOVING
+            if not hidden.any():
+                return frame
+            keep = ~hidden
+            return replace(
+                frame,
+                points=frame.points[keep],
+                semantic=None if frame.semantic is None else frame.semantic[keep],
+                instance=None if frame.instance is None else frame.instance[keep],
+            )
+
+        return replace(window, frames=_map_frames(window, hide))
 
 
 class _Occupancy:
