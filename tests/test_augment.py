@@ -402,7 +402,7 @@ def test_past_occlusion_hides_static_points_of_past_scans_only() -> None:
 
 
 def test_past_occlusion_invariants_on_a_scene() -> None:
-    window = replace(_moving_window(), frames=(*_moving_window().frames[:2], _frame()))
+    window = _moving_window()  # a car moving 1 m a scan beside a wall and a road, sensors apart
     transform = PastOcclusion(p=1.0, max_occluders=3, x_range=(0.0, 30.0), y_range=(-15.0, 15.0))
     removed = 0
     for seed in range(10):

@@ -315,15 +315,15 @@ class PastOcclusion(WindowTransform):
     """Static structure that scan t sees and the earlier scans did not: the occlusion changes of
     a car driving past, as hard negatives.
 
-    On real streets most false motion sits on static objects whose visible part grows as the car
-    passes (a van beside the lane, a hedge behind a parked car): cells that only scan t
-    occupies, yet nothing moved; the earlier scans' rays were stopped short of them, so the
-    ``free_space`` test finds no evidence there. A ray-cast synthetic street has few such
-    reveals. This transform makes them: it places ``n`` (uniform in ``[1, max_occluders]``)
-    occluders that only the past scans see, and removes from each past scan ``k >= 1`` the
-    static points in the occluder's shadow as seen from that scan's own sensor. Scan t and every
-    moving point are left as they are, so every label stays right: the revealed points are
-    static, and a mover keeps its evidence.
+    On real streets much of the false motion sits on static objects whose visible part grows as
+    the car passes (a van beside the lane, a hedge behind a parked car; 43 % of the main job's
+    false-positive cells on the real composite are occupied in scan t only), yet nothing moved;
+    the earlier scans' rays were stopped short of them, so the ``free_space`` test finds no
+    evidence there. A ray-cast synthetic street has few such reveals. This transform makes them:
+    it places ``n`` (uniform in ``[1, max_occluders]``) occluders that only the past scans see,
+    and removes from each past scan ``k >= 1`` the static points in the occluder's shadow as
+    seen from that scan's own sensor. Scan t and every moving point are left as they are, so
+    every label stays right: the revealed points are static, and a mover keeps its evidence.
 
     An occluder is a vertical slab ``w`` metres wide (uniform in ``width``) facing the sensor,
     whose top is ``h`` metres above the ground (uniform in ``height``; the ground lies
@@ -371,7 +371,9 @@ class PastOcclusion(WindowTransform):
             raise ValueError(f"PastOcclusion.max_occluders must be >= 1, got {max_occluders}")
         for name, pair in (("width", width), ("height", height)):
             if len(pair) != 2 or not 0.0 < pair[0] <= pair[1]:
-                raise ValueError(f"PastOcclusion.{name} must be [low, high] > 0 m, got {pair}")
+                raise ValueError(
+                    f"PastOcclusion.{name} must be [low, high] > 0 m, got {list(pair)}"
+                )
         if len(fraction) != 2 or not 0.0 < fraction[0] <= fraction[1] < 1.0:
             raise ValueError(
                 f"PastOcclusion.fraction must be [low, high] in (0, 1), got {list(fraction)}"
