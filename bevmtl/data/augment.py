@@ -77,6 +77,23 @@ def moving_points(frame: Frame, label_map: MotionLabelMap = _DEFAULT_MAP) -> int
     return int(np.count_nonzero(label_map.motion(frame.semantic) == MOVING))
 
 
+def _id_table(ids: Sequence[int]) -> npt.NDArray[np.bool_]:
+    """``(65536,) bool`` lookup of raw semantic ids (a gather is faster than ``np.isin``)."""
+    table = np.zeros(1 << 16, dtype=bool)
+    table[list(ids)] = True
+    return table
+
+
+def _rows(frame: Frame, keep: npt.NDArray[np.bool_]) -> Frame:
+    """``frame`` with only the points ``keep`` selects, and their labels."""
+    return replace(
+        frame,
+        points=frame.points[keep],
+        semantic=None if frame.semantic is None else frame.semantic[keep],
+        instance=None if frame.instance is None else frame.instance[keep],
+    )
+
+
 def _map_frames(window: Window, fn: Callable[[Frame, int], Frame]) -> tuple[Frame, ...]:
     """``fn(frame, k)`` on each distinct frame object (``k`` its first index); sharing kept."""
     done: dict[int, Frame] = {}
@@ -228,14 +245,7 @@ class RandomPointDropout(WindowTransform):
     def apply(self, window: Window, rng: np.random.Generator) -> Window:
         def drop(frame: Frame, k: int) -> Frame:
             keep = rng.random(len(frame.points)) >= rng.uniform(0.0, self.max_rate)
-            if not keep.any():
-                return frame
-            return replace(
-                frame,
-                points=frame.points[keep],
-                semantic=None if frame.semantic is None else frame.semantic[keep],
-                instance=None if frame.instance is None else frame.instance[keep],
-            )
+            return _rows(frame, keep) if keep.any() else frame
 
         return replace(window, frames=_map_frames(window, drop))
 
@@ -389,8 +399,7 @@ class PastOcclusion(WindowTransform):
         self.ground_ids = tuple(int(g) for g in ground_ids)
         self.x_range = None if x_range is None else (float(x_range[0]), float(x_range[1]))
         self.y_range = None if y_range is None else (float(y_range[0]), float(y_range[1]))
-        self._ground = np.zeros(1 << 16, dtype=bool)
-        self._ground[list(self.ground_ids)] = True
+        self._ground = _id_table(self.ground_ids)
 
     def _targets(self, frame: Frame) -> npt.NDArray[np.int64]:
         """Rows of ``frame`` that may be ``P``: static, not ground, inside the area."""
@@ -443,15 +452,7 @@ class PastOcclusion(WindowTransform):
             hidden = self.shadowed(frame.points, origins[k], slabs, tops)
             if frame.semantic is not None:
                 hidden &= _DEFAULT_MAP.motion(frame.semantic) != MOVING
-            if not hidden.any():
-                return frame
-            keep = ~hidden
-            return replace(
-                frame,
-                points=frame.points[keep],
-                semantic=None if frame.semantic is None else frame.semantic[keep],
-                instance=None if frame.instance is None else frame.instance[keep],
-            )
+            return _rows(frame, ~hidden) if hidden.any() else frame
 
         return replace(window, frames=_map_frames(window, hide))
 
@@ -581,16 +582,9 @@ class CutPasteMotion(WindowTransform):
         self.ego_half_size = (float(ego_half_size[0]), float(ego_half_size[1]))
         self.x_range = None if x_range is None else (float(x_range[0]), float(x_range[1]))
         self.y_range = None if y_range is None else (float(y_range[0]), float(y_range[1]))
-        self._cars, self._ground = self._table(self.car_ids), self._table(self.ground_ids)
+        self._cars, self._ground = _id_table(self.car_ids), _id_table(self.ground_ids)
 
     # -------------------------------------------------------------- helpers
-
-    @staticmethod
-    def _table(ids: Sequence[int]) -> npt.NDArray[np.bool_]:
-        """``(65536,) bool`` lookup of raw semantic ids (a gather is faster than ``np.isin``)."""
-        table = np.zeros(1 << 16, dtype=bool)
-        table[list(ids)] = True
-        return table
 
     def _car_rows(self, frame: Frame) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.uint16]]:
         """``(rows, instance ids)`` of the car points of ``frame`` that belong to an instance."""
