@@ -15,6 +15,8 @@ import pytest
 from bevmtl.data.motion import compensate
 from bevmtl.data.real_composite import (
     BACKGROUND_DIR,
+    BACKGROUND_MOVERS,
+    BACKGROUND_MOVING,
     BACKGROUND_POSES,
     BACKGROUND_SEMANTIC,
     CAR,
@@ -35,6 +37,8 @@ pytestmark = pytest.mark.realdata
 
 #: sequences with persons in the ``composite`` fixture (conftest), each with its twin
 NUM_SEQUENCES = 2
+#: raw ids of every moving point of a composite: pasted persons, the background's own mover
+MOVERS = [PERSON, BACKGROUND_MOVING]
 
 
 def _records(info: dict[str, Any], movers: bool) -> list[dict[str, Any]]:
@@ -65,7 +69,7 @@ def test_reads_back_in_the_semantickitti_layout(
         for i in range(len(seq)):
             sem, inst = seq.labels(i)
             assert len(sem) == len(seq.scan(i))
-            assert set(np.unique(sem)) <= {0, BACKGROUND_SEMANTIC, CAR, PERSON}
+            assert set(np.unique(sem)) <= {0, BACKGROUND_SEMANTIC, BACKGROUND_MOVING, CAR, PERSON}
             assert not inst[sem == BACKGROUND_SEMANTIC].any()
 
 
@@ -80,7 +84,7 @@ def test_moving_labels_are_the_pasted_persons(composite: tuple[Path, dict[str, A
             points = seq.scan(i)
             sem, inst = seq.labels(i)
             pasted = sum(p["scans"][i]["points"] for p in persons)
-            assert record["scans"][i]["moving_points"] == np.count_nonzero(sem == PERSON)
+            assert record["scans"][i]["moving_points"] == np.count_nonzero(np.isin(sem, MOVERS))
             # every pasted person point survived (objects never hide each other); warm-up
             # scans hold them unlabeled (0), their windows being padded
             expected = pasted if i >= warmup else 0
@@ -128,8 +132,9 @@ def test_occlusion_removes_what_an_object_hides_and_keeps_the_rest(
         seq = _sequence(root, record["name"])
         for i in range(len(seq)):
             points = seq.scan(i)
-            sem, inst = seq.labels(i)
-            kept = points[sem == BACKGROUND_SEMANTIC]
+            _, inst = seq.labels(i)
+            # the background: static (instance 0) and its own mover, whatever its label
+            kept = points[np.isin(inst, [0, *(m.instance for m in BACKGROUND_MOVERS)])]
             original = background.scan(i)
             hidden = np.zeros(len(original), dtype=bool)
             for o in record["objects"]:
@@ -156,11 +161,81 @@ def test_twins_hold_the_same_scans_without_persons(
         seq = _sequence(root, twin["name"])
         for i in range(len(seq)):
             sem, _ = seq.labels(i)
-            assert not np.isin(sem, [0, PERSON]).any()
-            assert twin["scans"][i]["moving_points"] == 0
+            assert not np.isin(sem, [PERSON]).any()
+            # the background's own mover is there too (0 in the warm-up scans; a pasted car
+            # in front of it may hide it)
+            assert twin["scans"][i]["moving_points"] == np.count_nonzero(sem == BACKGROUND_MOVING)
             assert np.count_nonzero(sem == CAR) == sum(
                 o["scans"][i]["points"] for o in twin["objects"]
             )
+
+
+def _new_points(points: npt.NDArray[np.floating], before: npt.NDArray[np.floating]) -> Any:
+    """``(N,) bool``: which ``points (N, 3)`` have no point of ``before (M, 3)`` (same frame,
+    metres) in their 0.25 m voxel or its 26 neighbours (none within 0.25 m, at least)."""
+    size = 0.25
+    key = np.floor(before / size).astype(np.int64)
+    lo = key.min(axis=0) - 1
+    span = key.max(axis=0) - lo + 2
+    occupied = np.unique(np.ravel_multi_index((key - lo).T, span))  # sorted
+    ij = np.floor(points / size).astype(np.int64) - lo
+    new = np.ones(len(points), dtype=bool)
+    for d in np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1])).reshape(3, -1).T:
+        at = ij + d
+        ok = np.flatnonzero(((at >= 0) & (at < span)).all(axis=1))
+        flat = np.ravel_multi_index(at[ok].T, span)
+        pos = np.minimum(np.searchsorted(occupied, flat), len(occupied) - 1)
+        new[ok[occupied[pos] == flat]] = False
+    return new
+
+
+def test_the_background_mover_is_labelled_moving_and_the_rest_is_static(
+    composite: tuple[Path, dict[str, Any]], shared_data: Path
+) -> None:
+    """The road user of KITTI 00 scans 0-5 (``BACKGROUND_MOVERS``) is labelled moving in every
+    sequence: all of it (no other point near its box), moving about 1.09 m per scan in the world,
+    and almost all of its points are where the previous scan had nothing, as on no static part."""
+    root, info = composite
+    (mover,) = BACKGROUND_MOVERS
+    assert info["background_movers"] == [mover.to_dict()]
+    background = SemanticKITTISequence(shared_data / BACKGROUND_DIR, poses_file=BACKGROUND_POSES)
+    poses = background.poses  # LiDAR poses, world = LiDAR frame of scan 0
+    world = [compensate(background.scan(i), poses[i], poses[0])[:, :3] for i in range(6)]
+    ground = [-1.73 + poses[i][2, 3] for i in range(6)]  # the road under the car, roughly
+    seen = 0
+    for name in [r["name"] for r in info["sequences"]]:
+        seq = _sequence(root, name)
+        for i in range(len(seq)):
+            sem, inst = seq.labels(i)
+            mine = inst == mover.instance
+            expected = BACKGROUND_MOVING if i >= info["warmup_scans"] else 0
+            assert set(np.unique(sem[mine])) <= {expected}  # empty where a pasted car hides it
+            assert not (sem == BACKGROUND_MOVING)[~mine].any()
+            seen += int(np.count_nonzero(sem[mine] == BACKGROUND_MOVING))
+    assert seen > 0
+    centres = []
+    for i in range(6):
+        w = world[i]
+        c = mover.centre(i)
+        near = (np.abs(w[:, 0] - c[0]) < 2.5) & (np.abs(w[:, 1] - c[1]) < 1.5)
+        above = w[:, 2] > ground[i] + mover.z_above_ground[0] + 0.1
+        box = np.abs(w[:, 0] - c[0]) <= mover.half_size[0]
+        box &= np.abs(w[:, 1] - c[1]) <= mover.half_size[1]
+        assert not (near & above & ~box).any()  # nothing of it sticks out of the box
+        centres.append(w[near & above].mean(axis=0))
+        if i == 0:
+            continue
+        own = near & above
+        static = (w[:, 2] > ground[i] + 0.3) & ~own  # static non-ground points in the grid
+        static &= (w[:, 0] - poses[i][0, 3] > 0) & (w[:, 0] - poses[i][0, 3] < 48)
+        static &= np.abs(w[:, 1]) < 16
+        new_own = _new_points(w[own], world[i - 1])
+        new_static = _new_points(w[static], world[i - 1])
+        # measured: 36-76 % of the mover's points, 0.2-0.4 % of the static ones
+        assert np.count_nonzero(new_own) >= 0.3 * len(new_own)
+        assert np.count_nonzero(new_static) <= 0.01 * len(new_static)
+        step = np.linalg.norm((centres[-1] - centres[-2])[:2])
+        assert 0.9 <= step <= 1.3, (i, step)
 
 
 def _files(root: Path) -> dict[str, bytes]:
@@ -205,7 +280,7 @@ def _persons_and_background(count: int, x_min: float, x_max: float) -> Any:
     per scan with x in (``x_min``, ``x_max``) m, |y| < 9 m and z in (-2.5, 1.0) m (LiDAR frame)."""
 
     def rule(sem: npt.NDArray[np.uint16], points: npt.NDArray[np.float32]) -> Any:
-        moving = sem == PERSON
+        moving = np.isin(sem, MOVERS)
         pick = (sem == BACKGROUND_SEMANTIC) & (points[:, 0] > x_min) & (points[:, 0] < x_max)
         pick &= (np.abs(points[:, 1]) < 9) & (points[:, 2] > -2.5) & (points[:, 2] < 1.0)
         moving[np.flatnonzero(pick)[:count]] = True
@@ -217,7 +292,6 @@ def _persons_and_background(count: int, x_min: float, x_max: float) -> Any:
 def test_score_predictions(composite: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
     root, info = composite
     grid = BEVGrid()
-    movers = {s["name"] for s in _records(info, True)}
 
     def static(sem: npt.NDArray[np.uint16], _: Any) -> Any:
         return np.zeros(len(sem), dtype=bool)
@@ -225,19 +299,23 @@ def test_score_predictions(composite: tuple[Path, dict[str, Any]], tmp_path: Pat
     _predict(root, tmp_path / "static", static)
     scores = score_predictions(root, tmp_path / "static", grid)
     assert set(scores) == {s["name"] for s in info["sequences"]}
-    for name, s in scores.items():
+    for s in scores.values():  # every sequence holds a mover: the background's own, at least
         assert s.fp == s.fp_in_grid == 0 and s.fp_per_scan == 0 and s.scans == 6
-        assert s.moving_iou == 0.0 if name in movers else np.isnan(s.moving_iou)
-        if name in movers:
-            assert s.moving == s.fn > 0
+        assert s.moving_iou == 0.0 and s.moving == s.fn > 0
 
-    _predict(root, tmp_path / "exact", lambda sem, _: sem == PERSON)
-    for name, s in score_predictions(root, tmp_path / "exact", grid).items():
-        assert s.fp == s.fn == 0
-        assert s.moving_iou == 1.0 if name in movers else np.isnan(s.moving_iou)
+    _predict(root, tmp_path / "exact", lambda sem, _: np.isin(sem, MOVERS))
+    for s in score_predictions(root, tmp_path / "exact", grid).values():
+        assert s.fp == s.fn == 0 and s.moving_iou == 1.0
+
+    # the background's mover predicted static is missed, not a false positive
+    _predict(root, tmp_path / "persons", lambda sem, _: sem == PERSON)
+    for name, s in score_predictions(root, tmp_path / "persons", grid).items():
+        seq = _sequence(root, name)
+        mover = sum(np.count_nonzero(seq.labels(i)[0] == BACKGROUND_MOVING) for i in range(6))
+        assert s.fp == 0 and s.fn == mover > 0
 
     def few(sem: npt.NDArray[np.uint16], points: npt.NDArray[np.float32]) -> Any:
-        moving = sem == PERSON
+        moving = np.isin(sem, MOVERS)
         inside = np.flatnonzero((sem == BACKGROUND_SEMANTIC) & grid.points_to_cells(points)[2])
         moving[inside[:7]] = True  # 7 static points inside the grid
         outside = np.flatnonzero((sem == BACKGROUND_SEMANTIC) & (points[:, 0] < -5))
@@ -245,10 +323,9 @@ def test_score_predictions(composite: tuple[Path, dict[str, Any]], tmp_path: Pat
         return moving
 
     _predict(root, tmp_path / "few", few)
-    for name, s in score_predictions(root, tmp_path / "few", grid).items():
+    for s in score_predictions(root, tmp_path / "few", grid).values():
         assert s.fp == 10 * 6 and s.fp_in_grid == 7 * 6 and s.fp_per_scan == 7.0
-        if name in movers:
-            assert s.moving_iou == pytest.approx(s.moving / (s.moving + 60))
+        assert s.moving_iou == pytest.approx(s.moving / (s.moving + 60))
 
     # a missing prediction file is named
     first = sorted((tmp_path / "few").rglob("*.label"))[0]
@@ -265,7 +342,7 @@ def test_cli_build_and_score(
     from bevmtl.cli.composite import main
 
     root, _ = composite
-    _predict(root, tmp_path / "preds", lambda sem, _: sem == PERSON)
+    _predict(root, tmp_path / "preds", lambda sem, _: np.isin(sem, MOVERS))
     assert main(["score", str(root), str(tmp_path / "preds")]) == 0
     out = capsys.readouterr().out
     assert "| 00 | yes | 6 |" in out and "| static | no |" in out
@@ -339,9 +416,9 @@ def test_real_metrics_by_hand(composite: tuple[Path, dict[str, Any]], tmp_path: 
 
     _predict(root, tmp_path / "preds", _persons_and_background(3, 5.0, 40.0))
     m = real_metrics(root, score_predictions(root, tmp_path / "preds", BEVGrid()))
-    walkers = sum(s["moving_points"] for r in _records(info, True) for s in r["scans"])
-    assert walkers > 0
-    assert m["real/moving_iou"] == pytest.approx(walkers / (walkers + 3 * 6 * NUM_SEQUENCES))
+    moving = sum(s["moving_points"] for r in _records(info, True) for s in r["scans"])
+    assert moving > 0
+    assert m["real/moving_iou"] == pytest.approx(moving / (moving + 3 * 6 * NUM_SEQUENCES))
     assert m["real/recall"] == 1.0
     assert m["real/fp_per_scan"] == m["real/static_fp_per_scan"] == 3.0
 

@@ -227,9 +227,10 @@ def test_real_walkers_stand_in_free_space_real_background_does_not(
     composite: tuple[Path, dict[str, Any]],
 ) -> None:
     """On real KITTI scans with real walking persons pasted in (SemanticKITTI poses), a tenth to
-    a quarter of the walkers' points lie where an earlier scan of the window saw through, and
-    about one static point in a thousand (measured: 13 % against 0.12 % on this fixture, 24 %
-    against 0.14 % on the default 8-sequence composite)."""
+    a quarter of the moving points lie where an earlier scan of the window saw through, and
+    about one static point in a thousand (measured: 12 % against 0.12 % on this fixture, 22 %
+    against 0.13 % on the default 8-sequence composite; the background's road user, driving
+    away, shows none: only the ``vacated`` test sees it)."""
     root, info = composite
     lm = MotionLabelMap.default()
     flagged = {MOVING: 0, STATIC: 0}

@@ -188,9 +188,10 @@ def evaluate_on_composite(
 def real_metrics(
     root: str | os.PathLike[str], scores: Mapping[str, CompositeScore]
 ) -> dict[str, float]:
-    """The run-level figures of per-sequence ``scores``: moving point IoU and recall of the
-    walkers' points (pooled over the sequences with persons) and false-positive points per
-    scan inside the grid (over the twins without persons, and over all)."""
+    """The run-level figures of per-sequence ``scores``: moving point IoU and recall (pooled
+    over the sequences with persons: the walkers and the background's own road user) and
+    false-positive points per scan inside the grid (over the twins without persons, and over
+    all)."""
     movers = _movers(root)
     walk = total_score({k: v for k, v in scores.items() if movers.get(k)})
     still = total_score({k: v for k, v in scores.items() if not movers.get(k)})
@@ -291,12 +292,13 @@ def main(argv: list[str] | None = None) -> int:
             cars = sum(not o["moving"] for o in seq["objects"])
             print(
                 f"{args.root}/sequences/{seq['name']}: {len(moving)} scans, moving points per "
-                f"scan {moving}, {len(speeds)} persons at {speeds} m/s, {cars} parked cars",
+                f"scan {moving}, {len(speeds)} persons at {speeds} m/s, {cars} parked cars, "
+                f"{len(info['background_movers'])} real mover in the background",
                 flush=True,
             )
         print(f"wrote {len(info['sequences'])} sequences and composite.json to {args.root}")
     elif args.command == "runs":
-        print("| run | walker IoU | walker recall | FP/scan in grid | FP/scan, no persons |")
+        print("| run | moving IoU | moving recall | FP/scan in grid | FP/scan, no persons |")
         print("|---|---|---|---|---|")
         for run, m in score_runs(args.root, args.runs):
             if isinstance(m, str):

@@ -2,12 +2,14 @@
 
 Backgrounds are the 6 consecutive real KITTI scans 000000-000005 of sequence 00
 (``kitti-odometry-seq00/sequences/00``) with SemanticKITTI's own poses
-(``poses_semantickitti.txt``). They have no labels: every background point is static and labelled
+(``poses_semantickitti.txt``). They have no labels. Every background point is labelled
 ``BACKGROUND_SEMANTIC = 9``, the id semantic-kitti-api's ``semantic-kitti-mos.yaml`` names
-``static``. ``MotionLabelMap`` maps it to static (so does the official MOS map), never to ignore:
-a moving prediction on the background is a false positive that the scores must count (0
-"unlabeled" or 1 "outlier" would hide it), and 9 claims no semantic class (road, building) that
-nobody checked.
+``static``, except those of the one real road user that moves through them
+(``BACKGROUND_MOVERS``, annotated by hand here): those are ``BACKGROUND_MOVING = 251``, that
+file's ``moving``. ``MotionLabelMap`` maps 9 to static (so does the official MOS map), never to
+ignore: a moving prediction on the background is a false positive that the scores must count (0
+"unlabeled" or 1 "outlier" would hide it), and 9 and 251 claim no semantic class (road,
+building, car) that nobody checked.
 
 Objects are real labelled SemanticKITTI instances of ``semantickitti-seq08-pair/sequences/08``
 (scans 000720 and 001500): moving persons (raw id 254) pasted walking, and cars (raw id 10) pasted
@@ -32,13 +34,15 @@ Written (``build_real_composite``, atomically as one folder)::
 
     ROOT/composite.json                 seed, sources, speeds, what was pasted where (per scan)
     ROOT/sequences/NN/velodyne/*.bin    background points first (file order), then the objects
-    ROOT/sequences/NN/labels/*.label    9 background, 10 car, 254 person (0 in warm-up scans)
+    ROOT/sequences/NN/labels/*.label    9 background, 251 the background's mover, 10 car,
+                                        254 person (movers 0 in warm-up scans)
     ROOT/sequences/NN/poses.txt         the background's poses (camera 0, KITTI convention)
     ROOT/sequences/NN/calib.txt         the background's calibration
 
 Sequences ``00 .. N-1`` hold persons and cars; ``N .. 2N-1`` are the same scans with the same cars
-and no person (false-positive counting). ``score_predictions`` scores ``bevmtl-eval`` predictions
-on it; ``composite_datamodule`` is the data module of ``conf/data/real_composite.yaml``.
+and no person (false-positive counting; the background's own mover is in both).
+``score_predictions`` scores ``bevmtl-eval`` predictions on it; ``composite_datamodule`` is the
+data module of ``conf/data/real_composite.yaml``.
 """
 
 from __future__ import annotations
@@ -74,10 +78,13 @@ if TYPE_CHECKING:
 
 __all__ = [
     "BACKGROUND_DIR",
+    "BACKGROUND_MOVERS",
+    "BACKGROUND_MOVING",
     "BACKGROUND_SEMANTIC",
     "CAR",
     "OBJECTS_DIR",
     "PERSON",
+    "BackgroundMover",
     "CompositeError",
     "CompositeScore",
     "Template",
@@ -94,6 +101,8 @@ __all__ = [
 
 #: Raw id of every background point: "static" in semantic-kitti-mos.yaml (module docstring).
 BACKGROUND_SEMANTIC = 9
+#: Raw id of the background's own movers: "moving" in semantic-kitti-mos.yaml (module docstring).
+BACKGROUND_MOVING = 251
 #: Raw ids of the pasted objects (semantic-kitti.yaml): moving-person and car.
 PERSON = 254
 CAR = 10
@@ -277,6 +286,80 @@ def ground_height(
     return float(np.percentile(pts[near, 2], percentile))
 
 
+# ----------------------------------------------------------------------------- background movers
+
+
+@dataclass(frozen=True)
+class BackgroundMover:
+    """A real object that moves through the background scans, annotated by hand.
+
+    The shared KITTI 00 scans have no labels, and they are not all static: a road user drives
+    ahead of the car, slightly left of its lane. Left at 9, its points would count as false
+    positives against a model that finds it. Its points in scan ``k`` are those inside an
+    axis-aligned box of the world frame (the LiDAR frame of scan 0, metres): centred at
+    ``start + k * step`` in x and y, ``half_size`` about it, and from ``z_above_ground[0]`` to
+    ``z_above_ground[1]`` above the ground there (``ground_height`` of all scans within 3 m).
+    It must hold at least ``min_points`` points of every scan (else the background files are
+    not the ones it was annotated on).
+
+    How it was annotated: the scans' non-ground points whose nearest neighbour in the previous
+    scan (both in the world frame, SemanticKITTI's poses) lies more than 0.3 m away were
+    clustered; one cluster of 50-80 points recurs in all six scans, moving 1.09 m per scan
+    (10.9 m/s) along the road; every other cluster appears in at most three scans, at no
+    consistent offset. ``start`` and ``step`` are the straight-line fit of the centre of its
+    points above ground (residuals below 0.12 m), ``half_size`` holds its 1.7 x 0.8 m of
+    returns with a margin, and no other point lies within 2.5 x 1.5 m of the centre.
+    """
+
+    description: str
+    instance: int
+    start: tuple[float, float]
+    step: tuple[float, float]
+    half_size: tuple[float, float] = (1.7, 1.0)
+    z_above_ground: tuple[float, float] = (0.2, 2.5)
+    min_points: int = 40
+
+    def centre(self, k: int) -> F64:
+        """``(2,)`` the box centre in scan ``k``, world frame [m]."""
+        return np.asarray(self.start) + k * np.asarray(self.step)
+
+    def inside(self, world: F64, k: int, ground: float) -> npt.NDArray[np.bool_]:
+        """``(N,) bool``: which points ``world (N, 3)`` (world frame [m]) of scan ``k`` are its,
+        with the ground at height ``ground`` [m] there."""
+        c = self.centre(k)
+        z = world[:, 2] - ground
+        return (
+            (np.abs(world[:, 0] - c[0]) <= self.half_size[0])
+            & (np.abs(world[:, 1] - c[1]) <= self.half_size[1])
+            & (z >= self.z_above_ground[0])
+            & (z <= self.z_above_ground[1])
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "description": self.description,
+            "semantic": BACKGROUND_MOVING,
+            "instance": self.instance,
+            "start_world_m": list(self.start),
+            "step_world_m": list(self.step),
+            "half_size_m": list(self.half_size),
+            "z_above_ground_m": list(self.z_above_ground),
+        }
+
+
+#: The movers of the background scans (``BackgroundMover``). Instance ids start at 1000, clear
+#: of the pasted objects' 1, 2, ...
+BACKGROUND_MOVERS = (
+    BackgroundMover(
+        "a road user ahead, 24-31 m, driving away at 10.9 m/s (0.8 m wide, 1.65 m tall: a "
+        "two-wheeler, by its returns)",
+        instance=1000,
+        start=(24.98, 2.17),
+        step=(1.088, 0.071),
+    ),
+)
+
+
 # ----------------------------------------------------------------------------- templates
 
 
@@ -396,7 +479,9 @@ class _Background:
     ``scans``: per scan ``(N_k, 4) float32`` (its LiDAR frame, metres; finite rows as in the
     file); ``poses_cam`` ``(F, 4, 4)`` camera-0 poses as stored; ``poses`` ``(F, 4, 4)`` LiDAR
     poses in the LiDAR frame of scan 0 (the world); ``calib`` the calibration matrices; ``world``
-    every scan's points in the world frame, indexed; ``cells`` each scan's range-image cells.
+    every scan's points in the world frame, indexed; ``cells`` each scan's range-image cells;
+    ``instance`` per scan ``(N_k,) uint16``: the ``BackgroundMover`` instance of each point (0:
+    static background).
     """
 
     seq: SemanticKITTISequence
@@ -406,6 +491,7 @@ class _Background:
     calib: dict[str, F64]
     world: _CloudIndex
     cells: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], F64]]
+    instance: list[npt.NDArray[np.uint16]]
 
 
 def _load_background(path: Path) -> _Background:
@@ -424,10 +510,42 @@ def _load_background(path: Path) -> _Background:
     if dropped:  # kept-row order must match the files for the occlusion bookkeeping
         raise CompositeError(f"{path / 'velodyne'}: non-finite points in {dropped}")
     poses = seq.poses  # DataError naming the file for a bad line or a non-rigid pose
-    world = np.concatenate([_transform(s, p) for s, p in zip(scans, poses, strict=True)])
+    per_scan = [_transform(s, p) for s, p in zip(scans, poses, strict=True)]
+    world = _CloudIndex(np.concatenate(per_scan))
     calib = read_calib(path / "calib.txt")
     cells = [range_image_cells(s) for s in scans]
-    return _Background(seq, scans, seq.poses_cam, poses, calib, _CloudIndex(world), cells)
+    return _Background(
+        seq,
+        scans,
+        seq.poses_cam,
+        poses,
+        calib,
+        world,
+        cells,
+        _mover_instances(path, per_scan, world),
+    )
+
+
+def _mover_instances(
+    path: Path, per_scan: Sequence[F64], world: _CloudIndex
+) -> list[npt.NDArray[np.uint16]]:
+    """Per scan ``(N_k,) uint16``: the ``BACKGROUND_MOVERS`` instance of each point (0: none);
+    ``per_scan`` the scans in the world frame [m]. A mover's box holding fewer than its
+    ``min_points`` in a scan is a ``CompositeError``: not the scans it was annotated on."""
+    out = [np.zeros(len(w), dtype=np.uint16) for w in per_scan]
+    for mover in BACKGROUND_MOVERS:
+        for k, w in enumerate(per_scan):
+            centre = [float(v) for v in mover.centre(k)]
+            ground = ground_height(world.near(centre, 3.0), centre, radius=3.0)
+            own = mover.inside(w, k, ground) if ground is not None else np.zeros(len(w), bool)
+            if np.count_nonzero(own) < mover.min_points:
+                raise CompositeError(
+                    f"{path / 'velodyne'}: scan {k} has {np.count_nonzero(own)} points in the "
+                    f"box of the annotated background mover ({mover.description}), expected >= "
+                    f"{mover.min_points}: not the KITTI 00 scans 000000-000005 it was annotated on"
+                )
+            out[k][own] = mover.instance
+    return out
 
 
 # ----------------------------------------------------------------------------- placement
@@ -628,6 +746,7 @@ def _compose_scan(
     cells: tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], F64],
     objects: Sequence[tuple[_Placed, F32]],
     labelled: bool,
+    mover_instance: npt.NDArray[np.uint16] | None = None,
 ) -> tuple[F32, npt.NDArray[np.uint16], npt.NDArray[np.uint16], dict[str, int]]:
     """One composite scan: the background points not hidden by an object (file order), then
     each object's points.
@@ -636,7 +755,10 @@ def _compose_scan(
         background: ``(N, 4) float32`` the real scan (its LiDAR frame).
         cells: its ``range_image_cells``.
         objects: ``(placed object, its (M, 4) float32 points in this scan)``.
-        labelled: whether persons get their moving label (False in warm-up scans: 0).
+        labelled: whether movers (persons, the background's own) get their moving label
+            (False in warm-up scans: 0).
+        mover_instance: ``(N,) uint16`` the background's ``BackgroundMover`` instance per point
+            (0: static background); default all static.
 
     Returns:
         ``points (P, 4)``, ``semantic (P,)``, ``instance (P,)``, and counts.
@@ -646,8 +768,13 @@ def _compose_scan(
         np.minimum(image, footprint_image(pts), out=image)
     hidden = _hidden(cells, image)
     parts = [background[~hidden]]
-    sem = [np.full(len(parts[0]), BACKGROUND_SEMANTIC, dtype=np.uint16)]
-    inst = [np.zeros(len(parts[0]), dtype=np.uint16)]
+    if mover_instance is None:
+        mover_instance = np.zeros(len(background), dtype=np.uint16)
+    bg_inst = mover_instance[~hidden]
+    bg_sem = np.full(len(parts[0]), BACKGROUND_SEMANTIC, dtype=np.uint16)
+    bg_sem[bg_inst > 0] = BACKGROUND_MOVING if labelled else UNLABELED
+    sem = [bg_sem]
+    inst = [bg_inst]
     for obj, pts in objects:
         semantic = obj.template.semantic
         if semantic == PERSON and not labelled:
@@ -659,7 +786,9 @@ def _compose_scan(
     counts = {
         "points": int(sum(len(p) for p in parts)),
         "background_hidden": int(np.count_nonzero(hidden)),
-        "moving_points": int(np.count_nonzero(semantic_all == PERSON)),
+        "moving_points": int(
+            np.count_nonzero((semantic_all == PERSON) | (semantic_all == BACKGROUND_MOVING))
+        ),
     }
     return np.concatenate(parts), semantic_all, np.concatenate(inst), counts
 
@@ -758,7 +887,7 @@ def build_real_composite(
             )
         placements.append(objs)
     info: dict[str, Any] = {
-        "format": 1,
+        "format": 2,
         "seed": int(seed),
         "num_sequences": num_sequences,
         "scan_period_s": SCAN_PERIOD,
@@ -768,11 +897,13 @@ def build_real_composite(
         "labels": {
             str(BACKGROUND_SEMANTIC): "background: static (semantic-kitti-mos.yaml 'static'; "
             "never ignored, so false positives on it count)",
+            str(BACKGROUND_MOVING): "the background's own mover (background_movers): moving",
             str(CAR): "pasted parked car: static",
             str(PERSON): "pasted walking person: moving",
-            str(UNLABELED): f"pasted person in the first {warmup_scans} scans: ignored "
+            str(UNLABELED): f"a mover in the first {warmup_scans} scans: ignored "
             "(their windows are padded)",
         },
+        "background_movers": [m.to_dict() for m in BACKGROUND_MOVERS],
         "grid": grid.to_dict(),
         "range_image": {
             "shape": list(RANGE_IMAGE_SHAPE),
@@ -821,7 +952,11 @@ def _write_sequence(
     for k, background in enumerate(bg.scans):
         name = f"{bg.seq.frame_ids[k]:06d}"
         points, sem, inst, counts = _compose_scan(
-            background, bg.cells[k], [(o, o.points[k]) for o in objs], labelled=k >= warmup_scans
+            background,
+            bg.cells[k],
+            [(o, o.points[k]) for o in objs],
+            labelled=k >= warmup_scans,
+            mover_instance=bg.instance[k],
         )
         write_scan(path / "velodyne" / f"{name}.bin", points)
         write_label(path / "labels" / f"{name}.label", sem, inst)
