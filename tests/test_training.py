@@ -206,3 +206,31 @@ def test_main_job_trains_evaluates_and_draws(tiny_root: Path, tmp_path: Path) ->
     # frames, then the motion task's ground truth, prediction and errors: four panels of the
     # quickstart grid (128 x 96 cells at 0.2 m), enlarged 4x, with 8 px gaps
     assert img.shape[:2] == (4 * 128, 4 * 4 * 96 + 3 * 8)
+
+
+def test_unseen_motion_is_ignored_in_the_chosen_splits_only(
+    tiny_root: Path, tiny_datamodule: Any, tmp_path: Path
+) -> None:
+    """``unseen_motion_splits=[train]``: a training window whose every past frame repeats scan t
+    keeps its static labels and has its moving ones ignored (255), cells and points; a window
+    with a real past scan, and every validation window, keep theirs; the shared sample cache
+    holds the labels as the files have them."""
+    plain, unseen = tiny_datamodule(tiny_root), tiny_datamodule(tiny_root)
+    for dm in (plain, unseen):
+        dm.cache, dm.cache_dir = True, tmp_path / "cache"
+    unseen.unseen_motion_splits = ("train",)
+    unseen.setup("fit")  # first: it writes the cache
+    plain.setup("fit")
+    for split, position, changed in (("train", 0, True), ("train", 1, False), ("val", 0, False)):
+        a, b = plain.datasets[split][position], unseen.datasets[split][position]
+        assert a["meta"]["padded"] == [False, position == 0, True]
+        for key in ("motion", "point_motion"):
+            moving = a[key] == 1
+            assert moving.any(), (split, position, key)  # the case says something
+            if changed:
+                assert (b[key][moving] == 255).all() and not (b[key] == 1).any()
+                assert torch.equal(b[key][~moving], a[key][~moving])
+            else:
+                assert torch.equal(a[key], b[key])
+    with pytest.raises(ValueError, match=r"data\.unseen_motion_splits"):
+        BEVDataModule(str(tiny_root), unseen_motion_splits=["training"])

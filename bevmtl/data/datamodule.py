@@ -207,6 +207,10 @@ class WindowDataset(Dataset[dict[str, Any]]):
             redrawn up to ``redraws`` times (the frame filter after augmentation).
         box_spec: detection labels to add to each sample (``BoxSpec``), or None.
         fields: extra per-sample arrays asked for by tasks (``bevmtl.data.requests``).
+        ignore_unseen_motion: in a window with no real past scan (a sequence's first: every
+            past frame repeats scan t), set the moving labels to ignore (255), BEV cells and
+            points alike: no pair of scans in it shows the motion, so a model could only learn
+            it from what movers look like. Static labels stay.
 
     Samples are indexed by position or by the sample keys of ``bevmtl.data.sampling``
     (``epoch * len + position``): each sample's augmentation is drawn from a generator seeded
@@ -226,8 +230,10 @@ class WindowDataset(Dataset[dict[str, Any]]):
         redraws: int = 3,
         box_spec: BoxSpec | None = None,
         fields: Sequence[SampleFields] = (),
+        ignore_unseen_motion: bool = False,
     ) -> None:
         self.index = index
+        self.ignore_unseen_motion = ignore_unseen_motion
         self.box_spec = box_spec
         self.fields = tuple(fields)
         self.encoder = encoder
@@ -330,8 +336,16 @@ class WindowDataset(Dataset[dict[str, Any]]):
         if "point_kept" in arrays:
             sample["meta"]["point_kept"] = torch.from_numpy(arrays["point_kept"])
         if "motion" in arrays:
-            sample["motion"] = torch.from_numpy(arrays["motion"].astype(np.int64))
-            sample["point_motion"] = torch.from_numpy(arrays["point_motion"])
+            motion, point_motion = arrays["motion"], arrays["point_motion"]
+            padded = arrays["padded"]
+            if self.ignore_unseen_motion and len(padded) > 1 and bool(np.all(padded[1:])):
+                # after the cache: a cached sample keeps the labels as the files have them
+                motion = np.where(motion == MOVING, IGNORE, motion).astype(motion.dtype)
+                point_motion = np.where(point_motion == MOVING, IGNORE, point_motion).astype(
+                    point_motion.dtype
+                )
+            sample["motion"] = torch.from_numpy(motion.astype(np.int64))
+            sample["point_motion"] = torch.from_numpy(point_motion)
         if "boxes" in arrays:
             sample["boxes"] = torch.from_numpy(arrays["boxes"].reshape(-1, 7))
             sample["box_labels"] = torch.from_numpy(arrays["box_labels"].reshape(-1))
@@ -452,6 +466,10 @@ class BEVDataModule(pl.LightningDataModule):
         box_source / min_box_points: see ``BoxSpec``.
         seed: the training order's seed (``EpochSampler``: each epoch's order is a function of
             the seed and the epoch, so a resumed run continues with the order it would have had).
+        unseen_motion_splits: the stages (``train``, ``val``, ``test``) whose windows without
+            a real past scan get their moving labels ignored (``WindowDataset``'s
+            ``ignore_unseen_motion``); default none, so evaluation scores every scan, as
+            semantic-kitti-api does.
     """
 
     def __init__(
@@ -483,6 +501,7 @@ class BEVDataModule(pl.LightningDataModule):
         box_source: str = "auto",
         min_box_points: int = 5,
         seed: int = 0,
+        unseen_motion_splits: Sequence[str] = (),
     ) -> None:
         super().__init__()
         self.seed = seed
@@ -524,6 +543,12 @@ class BEVDataModule(pl.LightningDataModule):
         if unknown:
             raise ValueError(f"data.augment_splits: {sorted(unknown)} not among train, val, test")
         self.augment_splits = tuple(augment_splits)
+        unknown = set(unseen_motion_splits) - {"train", "val", "test"}
+        if unknown:
+            raise ValueError(
+                f"data.unseen_motion_splits: {sorted(unknown)} not among train, val, test"
+            )
+        self.unseen_motion_splits = tuple(unseen_motion_splits)
         self.filter_after_augment = filter_after_augment
         frozen = isinstance(augment, Compose) and any(
             isinstance(t, FrozenWindow) for t in augment.transforms
@@ -738,14 +763,15 @@ class BEVDataModule(pl.LightningDataModule):
                 items,
                 self._augments("train"),
                 self.min_moving_points if self._filters_augmented() else 0,
+                stage="train",
             )
         if stage in (None, "fit", "validate") and "val" not in self.datasets:
             self.datasets["val"] = self._dataset(
-                self._index(self.val_split), None, self._augments("val")
+                self._index(self.val_split), None, self._augments("val"), stage="val"
             )
         if stage in (None, "test", "predict") and "test" not in self.datasets:
             self.datasets["test"] = self._dataset(
-                self._index(self.test_split), None, self._augments("test")
+                self._index(self.test_split), None, self._augments("test"), stage="test"
             )
 
     def dataset(self, split: str) -> WindowDataset:
@@ -760,6 +786,7 @@ class BEVDataModule(pl.LightningDataModule):
         items: Sequence[int] | None = None,
         augment: Transform | None = None,
         min_moving_points: int = 0,
+        stage: str | None = None,
     ) -> WindowDataset:
         cache = None
         if self.cache:
@@ -789,6 +816,7 @@ class BEVDataModule(pl.LightningDataModule):
             min_moving_points,
             box_spec=self.box_spec,
             fields=self.fields,
+            ignore_unseen_motion=stage in self.unseen_motion_splits,
         )
 
     # ------------------------------------------------------------------ class frequencies

@@ -19,9 +19,10 @@
 #   free_space, the share of scan t's points in a cell that lie where an earlier scan's laser went
 #   through, and vacated, the share of an earlier scan's points that lie where scan t's laser goes
 #   through. Seed 0 with both: 0.685 on the synthetic validation (0.705 with free_space alone,
-#   0.665 with neither), and on real scans a walker IoU of 0.437 (0.356, 0.348) with 284 false
-#   positives per scan (393, 396); seed 1: 0.710 (0.725, 0.645), 0.326 (0.280, 0.207) and 473
-#   (619, 852). They cost about 35 ms more preprocessing per window on one core.
+#   0.665 with neither), and on real scans (the composite's labels before 2026-12-22, which
+#   counted its background's road user as static) a walker IoU of 0.437 (0.356, 0.348) with
+#   284 false positives per scan (393, 396); seed 1: 0.710 (0.725, 0.645), 0.326 (0.280, 0.207)
+#   and 473 (619, 852). They cost about 35 ms more preprocessing per window on one core.
 defaults:
   - override /data: synthetic
   - override /grid: near    # 25.6 m x 19.2 m at 0.1 m: 256 x 192 cells
