@@ -538,9 +538,10 @@ def _mover_instances(
             centre = [float(v) for v in mover.centre(k)]
             ground = ground_height(world.near(centre, 3.0), centre, radius=3.0)
             own = mover.inside(w, k, ground) if ground is not None else np.zeros(len(w), bool)
-            if np.count_nonzero(own) < mover.min_points:
+            found = int(np.count_nonzero(own))
+            if found < mover.min_points:
                 raise CompositeError(
-                    f"{path / 'velodyne'}: scan {k} has {np.count_nonzero(own)} points in the "
+                    f"{path / 'velodyne'}: scan {k} has {found} points in the "
                     f"box of the annotated background mover ({mover.description}), expected >= "
                     f"{mover.min_points}: not the KITTI 00 scans 000000-000005 it was annotated on"
                 )
@@ -746,7 +747,7 @@ def _compose_scan(
     cells: tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], F64],
     objects: Sequence[tuple[_Placed, F32]],
     labelled: bool,
-    mover_instance: npt.NDArray[np.uint16] | None = None,
+    mover_instance: npt.NDArray[np.uint16],
 ) -> tuple[F32, npt.NDArray[np.uint16], npt.NDArray[np.uint16], dict[str, int]]:
     """One composite scan: the background points not hidden by an object (file order), then
     each object's points.
@@ -758,7 +759,7 @@ def _compose_scan(
         labelled: whether movers (persons, the background's own) get their moving label
             (False in warm-up scans: 0).
         mover_instance: ``(N,) uint16`` the background's ``BackgroundMover`` instance per point
-            (0: static background); default all static.
+            (0: static background).
 
     Returns:
         ``points (P, 4)``, ``semantic (P,)``, ``instance (P,)``, and counts.
@@ -768,8 +769,6 @@ def _compose_scan(
         np.minimum(image, footprint_image(pts), out=image)
     hidden = _hidden(cells, image)
     parts = [background[~hidden]]
-    if mover_instance is None:
-        mover_instance = np.zeros(len(background), dtype=np.uint16)
     bg_inst = mover_instance[~hidden]
     bg_sem = np.full(len(parts[0]), BACKGROUND_SEMANTIC, dtype=np.uint16)
     bg_sem[bg_inst > 0] = BACKGROUND_MOVING if labelled else UNLABELED
@@ -786,8 +785,9 @@ def _compose_scan(
     counts = {
         "points": int(sum(len(p) for p in parts)),
         "background_hidden": int(np.count_nonzero(hidden)),
+        # by the official MOS rule the scores use: persons and the background's mover
         "moving_points": int(
-            np.count_nonzero((semantic_all == PERSON) | (semantic_all == BACKGROUND_MOVING))
+            np.count_nonzero(MotionLabelMap.default().motion(semantic_all) == MOVING)
         ),
     }
     return np.concatenate(parts), semantic_all, np.concatenate(inst), counts
