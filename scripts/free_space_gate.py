@@ -16,7 +16,8 @@ the moving probability above which a cell is moving), evidence kind, window and 
 threshold, the moving IoU, recall and false positives per scan; ``--taus ''`` prints only the
 ungated rows, an operating-point sweep. ``--points`` scores points as ``bevmtl-composite
 score`` does (every labelled point of frame t; points outside the grid are predicted static;
-IoU over the ``--movers`` sequences, false positives over all scans); otherwise BEV cells as
+IoU and recall over the ``--movers`` sequences, false positives over all scans, as
+``bevmtl-composite score`` pools them); otherwise BEV cells as
 the validation ``bev_iou`` does.
 
     .venv/bin/python scripts/free_space_gate.py CKPT data/synthetic 16,17,18,19
@@ -157,6 +158,9 @@ def main() -> None:
         "--thresholds", default="0.5", help="decode thresholds (moving probability; 0.5: argmax)"
     )
     p.add_argument("--instances", action="store_true", help="moving objects without evidence")
+    p.add_argument(
+        "--tta", choices=("none", "mirror"), default="none", help="test-time augmentation"
+    )
     args = p.parse_args()
     if args.instances:
         grid = grid_from_config(load_model(args.ckpt)[1], str(args.ckpt))
@@ -171,6 +175,7 @@ def main() -> None:
     model, cfg = load_model(args.ckpt)
     model.eval()
     grid = grid_from_config(cfg, str(args.ckpt))
+    model.set_test_time_augmentation(args.tta, grid)
     data = cfg.get("data", {})
     encoder = BEVEncoder(grid=grid, channels=data.get("channels", ("max_height",)))
     label_map = MotionLabelMap.default()
@@ -179,7 +184,9 @@ def main() -> None:
     thresholds = [float(t) for t in args.thresholds.split(",")]
     movers = set(args.movers.split(",")) if args.movers else None
     task = model.tasks["motion"]
-    # (threshold, kind, k, tau) -> [TP, FP, FN, FP in the movers sequences, windows]
+    # (threshold, kind, k, tau) -> [TP, FP, FN, FP, windows]: FP over every window, the rest
+    # over the --movers sequences (the twins hold the background's own road user, whose
+    # points the IoU leaves to the sequences it is pooled over, as bevmtl-composite does)
     tally: dict[tuple[float, str, int, float], list[int]] = defaultdict(lambda: [0, 0, 0, 0, 0])
     for name in args.sequences.split(","):
         seq = SemanticKITTISequence(args.root / "sequences" / name)
@@ -213,11 +220,12 @@ def main() -> None:
                             labelled = enc.motion.reshape(-1) != IGNORE
                         row = tally[(thr, kind, k, tau)]
                         fp = int(np.count_nonzero(pred & ~truth & labelled))
-                        row[0] += int(np.count_nonzero(pred & truth & labelled))
                         row[1] += fp
-                        row[2] += int(np.count_nonzero(~pred & truth & labelled))
-                        row[3] += fp if movers is None or name in movers else 0
                         row[4] += 1
+                        if movers is None or name in movers:  # IoU and recall: these only
+                            row[0] += int(np.count_nonzero(pred & truth & labelled))
+                            row[2] += int(np.count_nonzero(~pred & truth & labelled))
+                            row[3] += fp
     unit = "points" if args.points else "cells"
     print(f"| threshold | evidence | window k | tau | moving IoU | recall | FP {unit} per scan |")
     print("|---|---|---|---|---|---|---|")
