@@ -51,6 +51,7 @@ __all__ = [
     "ENTRY_POINT_GROUP",
     "CheckpointError",
     "apply_decode_options",
+    "apply_test_time_augmentation",
     "apply_trained_data",
     "build_model",
     "check_data",
@@ -410,6 +411,19 @@ def apply_decode_options(model: MultiTaskModel, options: Any, where: str) -> Non
         raise ConfigError(f"{where}: expected task -> {{option: value}}, got {options!r}")
     try:
         model.set_decode_options(options)
+    except ValueError as err:
+        raise ConfigError(f"{where}: {err}") from None
+
+
+def apply_test_time_augmentation(
+    model: MultiTaskModel, mode: Any, grid: BEVGrid, where: str
+) -> None:
+    """``model.set_test_time_augmentation(mode, grid)`` (``None``: ``none``); ``ConfigError``
+    naming ``where`` for an unknown mode, an asymmetric grid or a task without a mirror rule."""
+    from bevmtl.errors import ConfigError
+
+    try:
+        model.set_test_time_augmentation("none" if mode is None else str(mode), grid)
     except ValueError as err:
         raise ConfigError(f"{where}: {err}") from None
 

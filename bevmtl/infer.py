@@ -201,12 +201,15 @@ class StreamingPredictor:
         threads: int | None = None,
         half: bool = False,
         trusted_targets: Sequence[str] = (),
+        tta: str = "none",
     ) -> StreamingPredictor:
         """A PyTorch predictor from a bevmtl checkpoint; grid, channels, label rule and T come
         from the config stored in it. Only allow-listed targets are built (``bevmtl.checkpoint``;
         ``trusted_targets`` adds the caller's); raises ``CheckpointError`` for a foreign,
-        untrusted or broken file."""
-        from bevmtl.checkpoint import grid_from_config, load_model
+        untrusted or broken file. ``tta``: test-time augmentation
+        (``MultiTaskModel.set_test_time_augmentation``: ``none`` or ``mirror``; ``ConfigError``
+        where the model cannot)."""
+        from bevmtl.checkpoint import apply_test_time_augmentation, grid_from_config, load_model
 
         where = f"ckpt_path={ckpt_path}"
         model, cfg = load_model(Path(ckpt_path), trusted=trusted_targets)
@@ -214,6 +217,7 @@ class StreamingPredictor:
         grid = grid_from_config(cfg, where)
         kwargs = {k: data[k] for k in ("channels", "label_rule") if k in data}
         encoder = BEVEncoder(grid=grid, **kwargs)
+        apply_test_time_augmentation(model, tta, grid, "tta")
         t = int(data.get("num_frames", 3))
         shape = (t, encoder.num_channels, *grid.shape)
         runner = TorchBackend.from_model(model, shape, device=device, threads=threads, half=half)

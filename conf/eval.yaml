@@ -19,6 +19,10 @@ split: val            # a split of data.splits
 # operating point: task -> decode option -> value, changed from the checkpoint's; each task
 # lists its own (Task.decode_options, see conf/task/), e.g. +decode.<task>.threshold=0.8
 decode: {}
+# test-time augmentation: none, or mirror (each window and its mirror image across the grid's
+# centre line, y -> -y, averaged by every task's rule; twice the network's time; needs a grid
+# symmetric about y = 0)
+tta: none
 write_predictions: true
 predictions_dir: ${paths.output_dir}/predictions
 batch_size: ${data.batch_size}

@@ -21,3 +21,6 @@ out_dir: ${paths.output_dir}
 # operating point the manifest records and deployment applies: task -> decode option -> value
 # (Task.decode_options, see conf/task/), e.g. +decode.<task>.threshold=0.8
 decode: {}
+# test-time augmentation built into the graph (the manifest records it): none, or mirror (the
+# window and its mirror image, y -> -y, averaged inside the graph: twice the network's time)
+tta: none

@@ -35,7 +35,11 @@ Deployment and pictures use one decoding path, the torch-only ``decode``:
 * ``export_info()``: what a deployment manifest records of the task (classes, decode rule);
 * ``decode_options()`` / ``set_decode_options(options)``: the operating point of ``decode``
   (thresholds), changeable after training; the manifest records it;
-* ``report_masks(decoded, batch, b)``: a binary per-frame confusion for the evaluation report.
+* ``report_masks(decoded, batch, b)``: a binary per-frame confusion for the evaluation report;
+* ``merge_mirrored(outputs, mirrored)``: the rule of test-time mirroring
+  (``MultiTaskModel.set_test_time_augmentation("mirror", grid)``): raw outputs that average a
+  window and its mirror image across the grid's centre line (y -> -y); a task without one
+  (the default) cannot run mirrored.
 
 ``decoded`` there is one sample's slice of ``decode``'s output (``one_sample``).
 """
@@ -65,6 +69,7 @@ __all__ = [
     "StageMetrics",
     "Task",
     "cell_values",
+    "mean_softmax_logits",
     "one_sample",
 ]
 
@@ -157,6 +162,15 @@ def cell_values(grid_map: Tensor, cells: Tensor, outside: float | bool) -> Tenso
         )
     picked = flat[cells.clamp(min=0)]
     return torch.where(cells >= 0, picked, torch.full_like(picked, outside))
+
+
+def mean_softmax_logits(a: Tensor, b: Tensor, dim: int = 1) -> Tensor:
+    """Logits whose softmax over ``dim`` is the mean of ``a``'s and ``b``'s (same shape): the
+    log of the averaged class probabilities, up to a constant (``log 2``) that softmax and
+    logit differences ignore. Log-sum-exp of the log-softmaxes, so no probability underflows
+    to ``log 0``; for ``Task.merge_mirrored`` of class-logit maps."""
+    both = torch.stack([a.float().log_softmax(dim), b.float().log_softmax(dim)])
+    return torch.logsumexp(both, dim=0)
 
 
 def one_sample(decoded: Mapping[str, Tensor], b: int) -> dict[str, Tensor]:
@@ -361,3 +375,30 @@ class Task(nn.Module, abc.ABC):
     def export_info(self) -> dict[str, Any]:
         """What a deployment manifest records of this task (classes, decode rule)."""
         return {}
+
+    def merge_mirrored(
+        self, outputs: Mapping[str, Tensor], mirrored: Mapping[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """Raw outputs that average a window with its mirror image (test-time mirroring).
+
+        Args:
+            outputs: this task's raw outputs ``{key: (B, ., H', W')}`` of the windows.
+            mirrored: its raw outputs of the same windows mirrored across the grid's centre line
+                (BEV columns reversed: y -> -y in the LiDAR frame), with the columns of every
+                map already reversed back, so cell ``(r, c)`` of both describes the same place.
+                What is left to the task is what the mirror does to the *values* (a lateral
+                offset or a heading changes sign) and how two views are averaged.
+
+        Returns raw outputs of ``outputs``' keys and shapes that ``decode``, ``loss`` and the
+        metrics read as they read ``forward``'s (e.g. log-probabilities as logits). It runs in the
+        exported graph, so it must be torch only and traceable. The default raises
+        ``NotImplementedError``: a task has no mirror rule unless it states one.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} has no test-time mirror rule (Task.merge_mirrored)"
+        )
+
+    @classmethod
+    def mirrors(cls) -> bool:
+        """Whether this task states a test-time mirror rule (overrides ``merge_mirrored``)."""
+        return cls.merge_mirrored is not Task.merge_mirrored

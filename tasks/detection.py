@@ -32,7 +32,7 @@ from torchmetrics import MetricCollection
 
 from bevmtl.geometry import BEVGrid
 
-from .base import DataRequest, Drawing, Task
+from .base import DataRequest, Drawing, Task, mean_softmax_logits
 from .detection_metrics import BEVIoUAP, CenterDistanceAP
 
 __all__ = ["KeypointDetectionTask", "gaussian_radius", "yaw_to_bin"]
@@ -421,6 +421,36 @@ class KeypointDetectionTask(Task):
 
     def decode_options(self) -> dict[str, Any]:
         return {"score_threshold": self.score_threshold}
+
+    def merge_mirrored(
+        self, outputs: Mapping[str, Tensor], mirrored: Mapping[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """The two views averaged, the mirror's values mapped back first.
+
+        Mirroring across the grid's centre line puts a centre at sub-cell lateral offset ``o``
+        (cells, ``[0, 1)``) of reversed column ``W - 1 - c`` at ``1 - o`` of column ``c``, and
+        turns a heading ``yaw`` into ``-yaw``: yaw bin ``i`` into bin ``N_b - 1 - i`` with
+        residual ``-r`` (``bin_to_yaw``: ``-pi + (i + 0.5 + r) * 2 pi / N_b``). The heatmaps
+        and yaw bins are averaged as probabilities (sigmoid, softmax) and returned as logits;
+        offsets, heights, log sizes and residuals as values.
+        """
+        m = dict(mirrored)
+        offset = m["offset"]
+        m["offset"] = torch.cat([offset[:, :1], 1.0 - offset[:, 1:]], dim=1)
+        m["yaw_bin"] = m["yaw_bin"].flip(1)
+        m["yaw_res"] = -m["yaw_res"].flip(1)
+        a, b = outputs["heatmap"].float(), m["heatmap"].float()
+        # logit of the mean probability: log(mean sigmoid) - log(mean (1 - sigmoid)), each a
+        # log-sum-exp of log-sigmoids, so a confident centre does not saturate to log 0
+        present = torch.logsumexp(torch.stack([-F.softplus(-a), -F.softplus(-b)]), dim=0)
+        absent = torch.logsumexp(torch.stack([-F.softplus(a), -F.softplus(b)]), dim=0)
+        merged = {
+            key: (outputs[key].float() + m[key].float()) / 2
+            for key in ("offset", "z", "size", "yaw_res")
+        }
+        merged["heatmap"] = present - absent
+        merged["yaw_bin"] = mean_softmax_logits(outputs["yaw_bin"], m["yaw_bin"])
+        return merged
 
     def export_info(self) -> dict[str, Any]:
         return {

@@ -40,7 +40,7 @@ from torchmetrics import Metric, MetricCollection
 from bevmtl.data.labels import IGNORE, MOVING, RAW_MOVING, RAW_STATIC, STATIC
 from bevmtl.losses import WeightedCrossEntropy
 
-from .base import STAGES, Drawing, StageMetrics, Task, cell_values
+from .base import STAGES, Drawing, StageMetrics, Task, cell_values, mean_softmax_logits
 
 __all__ = [
     "STAGES",
@@ -224,6 +224,17 @@ def _metric_collection() -> MetricCollection:
     )
 
 
+def _static_without_past(frames: Tensor, logits: Tensor) -> Tensor:
+    """``logits (B, 2, H, W)`` with every cell of the windows whose past frames equal frame t
+    (``frames (B, T, C, H, W)``, T >= 2, bit for bit: the padding copies the scan) set to a sure
+    static (moving logit 30 below static). Reductions and a select only, so it exports."""
+    change = (frames[:, 1:] - frames[:, :1]).abs().flatten(1).amax(dim=1)  # (B,)
+    unseen = (change == 0)[:, None, None, None]
+    static = torch.zeros_like(logits[:, :1])
+    sure = torch.cat([static, static - 30.0], dim=1)  # channel order = labels: STATIC 0, MOVING 1
+    return torch.where(unseen, sure, logits)
+
+
 class MotionSegTask(Task):
     """Motion segmentation task: owns the head, its weighted loss terms and its metrics.
 
@@ -241,6 +252,11 @@ class MotionSegTask(Task):
         threshold: a cell is moving when its softmax moving probability exceeds this, in
             (0, 1); 0.5 is argmax. The operating point: a decode option (``decode_options``),
             changeable after training, e.g. ``bevmtl-eval +decode.motion.threshold=0.8``.
+        static_without_past: outside training, a window whose past frames all equal frame t
+            (a sequence or stream start, where the padding repeats the scan) is decoded static
+            in every cell: nothing in it can show motion, so a cell called moving there is
+            called so from its look alone. Part of ``forward`` (so of an exported graph); for a
+            ``T >= 2`` head only; false keeps the network's own answer.
 
     Metrics (``metric_set``): ``bev_iou``, ``bev_iou_skip_empty``, ``point_iou``,
     ``point_iou_in_grid`` (logged as ``<stage>/<task>/<name>``).
@@ -254,9 +270,11 @@ class MotionSegTask(Task):
         use_backbone_encoder: bool | str = "auto",
         metrics_on_train: bool = True,
         threshold: float = 0.5,
+        static_without_past: bool = True,
     ) -> None:
         super().__init__(metrics_on_train)
         self.threshold = threshold
+        self.static_without_past = bool(static_without_past)
         if use_backbone_encoder not in (True, False, "auto"):
             raise ValueError(
                 f"use_backbone_encoder must be true, false or auto, got {use_backbone_encoder!r}"
@@ -338,13 +356,17 @@ class MotionSegTask(Task):
         if frames.ndim != 5:
             raise ValueError(f"batch['bev'] must be (B, T, C, H, W), got {tuple(frames.shape)}")
         if not self.use_backbone_encoder:
-            return dict(self.head(frames))
-        if features is None or any(k not in features for k in BACKBONE_ENCODER_KEYS):
-            raise ValueError(
-                f"use_backbone_encoder needs backbone features {list(BACKBONE_ENCODER_KEYS)}"
-            )
-        current = {k: features[k] for k in BACKBONE_ENCODER_KEYS}
-        return dict(self.head(frames, current_features=current))
+            out = dict(self.head(frames))
+        else:
+            if features is None or any(k not in features for k in BACKBONE_ENCODER_KEYS):
+                raise ValueError(
+                    f"use_backbone_encoder needs backbone features {list(BACKBONE_ENCODER_KEYS)}"
+                )
+            current = {k: features[k] for k in BACKBONE_ENCODER_KEYS}
+            out = dict(self.head(frames, current_features=current))
+        if self.static_without_past and not self.training and frames.shape[1] > 1:
+            out["logits"] = _static_without_past(frames, out["logits"])
+        return out
 
     def loss(self, outputs: Mapping[str, Tensor], targets: Mapping[str, Any]) -> dict[str, Tensor]:
         """Weighted loss terms ``{"loss_<name>": scalar}``; their sum is the task's loss."""
@@ -401,6 +423,13 @@ class MotionSegTask(Task):
         else:
             moving = (logits[:, MOVING].float() - logits[:, STATIC].float()) > margin
         return {"moving": moving, "prob": logits.float().softmax(dim=1)[:, MOVING]}
+
+    def merge_mirrored(
+        self, outputs: Mapping[str, Tensor], mirrored: Mapping[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """``{"logits": (B, 2, H, W)}`` whose softmax is the mean of the two views' moving and
+        static probabilities (motion is a per-cell class: the mirror leaves its values alone)."""
+        return {"logits": mean_softmax_logits(outputs["logits"], mirrored["logits"])}
 
     def set_class_frequencies(self, freqs: Sequence[float]) -> None:
         """Pass ``[f_static, f_moving]`` to every loss that derives weights from frequencies."""

@@ -199,3 +199,79 @@ def test_export_stream_and_draw_every_task(
     )
     written = render(viz)
     assert any(p.name.startswith("fig1_01_") for p in written)
+
+
+@pytest.mark.slow
+def test_mirrored_test_time_augmentation_for_every_task(
+    trained: dict[str, Any], tiny_root: Path, tmp_path: Path
+) -> None:
+    """``tta=mirror`` through evaluation, export and streaming: the graph holds the mirror, the
+    PyTorch predictor and the export agree, and the answer to a mirror image is the mirror
+    image of the answer (each task's values mapped back as its ``merge_mirrored`` says)."""
+    import torch
+
+    from bevmtl.checkpoint import grid_from_config, load_model
+    from bevmtl.cli.eval import evaluate
+    from bevmtl.cli.export import run_export
+    from bevmtl.cli.infer import main as infer_main
+    from bevmtl.data.semantickitti import SemanticKITTISequence
+    from bevmtl.errors import ConfigError
+    from bevmtl.infer import StreamingPredictor
+
+    data = [f"data.root={tiny_root}", "data.splits={train:['00'],val:['01'],test:['01']}"]
+    ckpt = f"ckpt_path={trained['ckpt']}"
+    metrics = evaluate(_compose("eval", [*data, ckpt, "split=val", "tta=mirror"], tmp_path / "e"))
+    for task in trained["tasks"]:
+        assert any(k.startswith(f"val/{task}/") for k in metrics), (task, sorted(metrics))
+    with pytest.raises(ConfigError, match=r"^tta: test-time augmentation 'flip'"):
+        evaluate(_compose("eval", [*data, ckpt, "split=val", "tta=flip"], tmp_path / "bad"))
+
+    model, cfg = load_model(trained["ckpt"])
+    model.set_test_time_augmentation("mirror", grid_from_config(cfg, "ckpt"))
+    bev = torch.rand(1, 3, 3, 64, 64)
+    with torch.no_grad():
+        out, of_mirror = model({"bev": bev}), model({"bev": bev.flip(-1)})
+    for task, maps in out.items():
+        back = {k: v.flip(-1) for k, v in of_mirror[task].items()}
+        if task == "detection":  # lateral offset and heading change sign in the mirror
+            back["offset"] = torch.cat([back["offset"][:, :1], 1 - back["offset"][:, 1:]], 1)
+            back["yaw_bin"], back["yaw_res"] = back["yaw_bin"].flip(1), -back["yaw_res"].flip(1)
+        for key, value in maps.items():
+            if key in ("logits", "yaw_bin"):  # logits up to a constant per cell
+                value, back[key] = value.log_softmax(1), back[key].log_softmax(1)
+            torch.testing.assert_close(back[key], value, atol=1e-4, rtol=1e-4, msg=key)
+
+    export_dir = tmp_path / "export"
+    run_export(
+        _compose(
+            "export",
+            [
+                *data,
+                ckpt,
+                "export=cpu",
+                "export.precisions=[fp32]",
+                f"out_dir={export_dir}",
+                "tta=mirror",
+                "options.calibration_windows=2",
+                "options.parity_windows=2",
+                "options.eval_windows=2",
+                "options.latency_repeat=1",
+            ],
+            tmp_path / "export_run",
+        )
+    )
+    manifest = json.loads((export_dir / "manifest.json").read_text())
+    assert manifest["test_time_augmentation"] == "mirror"
+    seq = SemanticKITTISequence(tiny_root / "sequences" / "01")
+    mirrored = StreamingPredictor.from_checkpoint(trained["ckpt"], threads=1, tta="mirror")
+    plain = StreamingPredictor.from_checkpoint(trained["ckpt"], threads=1)
+    ort = StreamingPredictor.from_export(export_dir, precision="fp32", threads=1)
+    for i in range(2):
+        a, b = mirrored.step(seq.scan(i), seq.poses[i]), ort.step(seq.scan(i), seq.poses[i])
+        c = plain.step(seq.scan(i), seq.poses[i])
+        for name in a.raw:
+            np.testing.assert_allclose(a.raw[name], b.raw[name], atol=1e-3)
+        assert any(not np.allclose(a.raw[n], c.raw[n], atol=1e-3) for n in a.raw)
+    with pytest.raises(SystemExit) as exit_info:
+        infer_main(["--export", str(export_dir), "--sequence", str(seq.path), "--tta", "mirror"])
+    assert exit_info.value.code == 2

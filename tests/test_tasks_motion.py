@@ -450,3 +450,36 @@ def test_overfits_one_synthetic_batch():
         opt.step()
     task.update_metrics("train", task(None, batch), targets)
     assert task.metrics["train"]["bev_iou"].compute().item() >= 0.95
+
+
+def test_a_window_whose_past_repeats_frame_t_is_static_outside_training() -> None:
+    torch.manual_seed(0)
+    head = StandInHead()
+    with torch.no_grad():  # a head that calls every cell moving
+        head.net[-1].bias.copy_(torch.tensor([-5.0, 5.0]))
+    task = MotionSegTask(head).eval()
+    scan = torch.rand(1, 1, 3, 4, 5)
+    start = scan.expand(1, 3, 3, 4, 5).clone()  # a sequence start: the padding repeats scan t
+    later = start.clone()
+    later[0, 2, 1, 3, 4] += 0.25  # one cell of one past frame differs: a real past
+    batch = torch.cat([start, later])
+    with torch.no_grad():
+        raw = head(batch)["logits"]
+        out = task(None, {"bev": batch})["logits"]
+        decoded = task.decode({"logits": out})
+        task.train()
+        trained = task(None, {"bev": batch})["logits"]
+        task.eval()
+        task.static_without_past = False
+        kept = task(None, {"bev": batch})["logits"]
+    assert not decoded["moving"][0].any() and decoded["moving"][1].all()
+    torch.testing.assert_close(out[0].softmax(0)[1], torch.full((4, 5), 1 / (1 + math.exp(30))))
+    torch.testing.assert_close(out[1], raw[1])  # a window with a past is the network's
+    torch.testing.assert_close(trained, raw)  # the loss sees the network's answer
+    torch.testing.assert_close(kept, raw)
+    single = MotionSegTask(StandInHead(num_frames=1)).eval()  # no past by design: untouched
+    with torch.no_grad():
+        alone = scan[:, :1]
+        torch.testing.assert_close(
+            single(None, {"bev": alone})["logits"], single.head(alone)["logits"]
+        )

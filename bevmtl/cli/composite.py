@@ -96,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "runs", nargs="+", help="training output folders (with checkpoints/) or multirun sweeps"
     )
+    r.add_argument(
+        "--tta",
+        choices=("none", "mirror"),
+        default="none",
+        help="test-time augmentation of the predictions (bevmtl-eval tta=; default none)",
+    )
     return p
 
 
@@ -161,11 +167,15 @@ def format_scores(root: str | os.PathLike[str], scores: Mapping[str, CompositeSc
 
 
 def evaluate_on_composite(
-    ckpt: str | os.PathLike[str], root: str | os.PathLike[str], out: str | os.PathLike[str]
+    ckpt: str | os.PathLike[str],
+    root: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    overrides: Sequence[str] = (),
 ) -> dict[str, CompositeScore]:
     """Predict every sequence of the composite at ``root`` with ``ckpt`` (``bevmtl-eval``:
     metrics and ``.label`` files under ``out/predictions``) and score the predictions, false
     positives counted inside the checkpoint's own BEV grid; per sequence, as ``score_predictions``.
+    ``overrides``: more ``bevmtl-eval`` overrides (``tta=mirror``, ``+decode.<task>.<option>=``).
     """
     from bevmtl.cli.eval import evaluate
 
@@ -177,6 +187,7 @@ def evaluate_on_composite(
             f"data.root={root}",
             f"paths.output_dir={out}",
             "split=val",
+            *overrides,
         ],
     )
     holder: dict[str, Any] = {}
@@ -243,11 +254,12 @@ def _run_folders(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
 
 
 def score_runs(
-    root: str | os.PathLike[str], runs: Sequence[str | os.PathLike[str]]
+    root: str | os.PathLike[str], runs: Sequence[str | os.PathLike[str]], tta: str = "none"
 ) -> list[tuple[Path, dict[str, float] | str]]:
-    """Predict and score the composite at ``root`` with each run's best checkpoint; write each
-    run's ``real_metrics`` to ``RUN/real_composite.json`` (atomically) and return them, or for a
-    run that could not be scored (no best checkpoint, a checkpoint that does not load) why."""
+    """Predict and score the composite at ``root`` with each run's best checkpoint (``tta``:
+    its test-time augmentation, ``none`` or ``mirror``); write each run's ``real_metrics`` to
+    ``RUN/real_composite.json`` (atomically) and return them, or for a run that could not be
+    scored (no best checkpoint, a checkpoint that does not load) why."""
     read_composite_info(root)  # a missing or unbuilt composite fails before any model is loaded
     done: list[tuple[Path, dict[str, float] | str]] = []
     for run in _run_folders(runs):
@@ -256,12 +268,12 @@ def score_runs(
             done.append((run, "no best checkpoint"))
             continue
         try:
-            scores = evaluate_on_composite(ckpt, root, run / "real_composite")
+            scores = evaluate_on_composite(ckpt, root, run / "real_composite", [f"tta={tta}"])
         except BEVMTLError as err:  # one bad run does not stop the sweep's others
             done.append((run, " ".join(str(err).split())))
             continue
         metrics = real_metrics(root, scores)
-        record = {**metrics, "checkpoint": str(ckpt), "composite": str(root)}
+        record = {**metrics, "checkpoint": str(ckpt), "composite": str(root), "tta": tta}
         atomic_write_text(run / REAL_METRICS, json.dumps(record, indent=2) + "\n")
         done.append((run, metrics))
     return done
@@ -300,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "runs":
         print("| run | moving IoU | moving recall | FP/scan in grid | FP/scan, no persons |")
         print("|---|---|---|---|---|")
-        for run, m in score_runs(args.root, args.runs):
+        for run, m in score_runs(args.root, args.runs, args.tta):
             if isinstance(m, str):
                 print(f"| {run} | skipped: {m} | | | |", flush=True)
                 continue

@@ -26,7 +26,12 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from bevmtl.checkpoint import apply_decode_options, load_with_data, names
+from bevmtl.checkpoint import (
+    apply_decode_options,
+    apply_test_time_augmentation,
+    load_with_data,
+    names,
+)
 from bevmtl.cli.common import cli_errors
 from bevmtl.config import register_resolvers
 from bevmtl.errors import ConfigError
@@ -51,6 +56,7 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     trusted = names(cfg.get("trusted_targets"))
     model, ckpt_cfg, datamodule = load_with_data(cfg.ckpt_path, cfg.data, trusted)
     apply_decode_options(model, cfg.get("decode"), "decode")
+    apply_test_time_augmentation(model, cfg.get("tta"), datamodule.grid, "tta")
     module = BEVMTLModule(model, optimizer=torch.optim.SGD, run_config=ckpt_cfg)
     split = cfg.split
     if split not in datamodule.splits:

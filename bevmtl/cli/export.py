@@ -33,12 +33,17 @@ __all__ = ["main", "run_export"]
 
 def run_export(cfg: DictConfig) -> Any:
     """Run the export described by ``cfg`` (``conf/export.yaml``); returns the ``ExportResult``."""
-    from bevmtl.checkpoint import apply_decode_options, load_with_data
+    from bevmtl.checkpoint import (
+        apply_decode_options,
+        apply_test_time_augmentation,
+        load_with_data,
+    )
     from bevmtl.export.pipeline import export_model
 
     trusted = names(cfg.get("trusted_targets"))
     model, stored, datamodule = load_with_data(cfg.ckpt_path, cfg.data, trusted)
     apply_decode_options(model, cfg.get("decode"), "decode")  # the manifest records them
+    apply_test_time_augmentation(model, cfg.get("tta"), datamodule.grid, "tta")
     target = build(cfg.export)
     options = build(cfg.options)
     result = export_model(

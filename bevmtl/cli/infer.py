@@ -164,9 +164,14 @@ def _segmenter(args: argparse.Namespace) -> tuple[Any, str]:
         )
         return seg, f"{args.precision} on {args.backend}"
     seg = StreamingPredictor.from_checkpoint(
-        args.ckpt, device=args.device, threads=args.threads, trusted_targets=args.trust_target
+        args.ckpt,
+        device=args.device,
+        threads=args.threads,
+        trusted_targets=args.trust_target,
+        tta=args.tta,
     )
-    return seg, f"PyTorch on {args.device}"
+    mirrored = ", mirrored test-time augmentation" if args.tta == "mirror" else ""
+    return seg, f"PyTorch on {args.device}{mirrored}"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -205,6 +210,14 @@ def _parser() -> argparse.ArgumentParser:
         "TASK.threshold=0.8; each task lists its own (Task.decode_options)",
     )
     ap.add_argument(
+        "--tta",
+        choices=("none", "mirror"),
+        default="none",
+        help="with --ckpt: test-time augmentation, none (default) or mirror (each window and "
+        "its mirror image, y -> -y, averaged: twice the network's time); an export has its own "
+        "in its graph (bevmtl-export tta=mirror)",
+    )
+    ap.add_argument(
         "--on-error",
         choices=("stop", "skip"),
         default="stop",
@@ -220,6 +233,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.limit is not None and args.limit < 0:
         ap.error(f"--limit must be >= 0, got {args.limit}")
+    if args.export is not None and args.tta != "none":
+        ap.error("--tta applies to --ckpt; an export's graph has its own (bevmtl-export tta=)")
     decode: dict[str, dict[str, str]] = {}
     for item in args.decode:
         key, eq, value = item.partition("=")

@@ -136,6 +136,7 @@ def build_manifest(
     reports: Mapping[str, Any] | None = None,
     model_config: Mapping[str, Any] | None = None,
     complete: bool = True,
+    test_time_augmentation: str = "none",
 ) -> dict[str, Any]:
     """The manifest as a plain dict (see the module docstring for what it holds).
 
@@ -152,6 +153,9 @@ def build_manifest(
         variants: precision -> ``{"file", "sha256", "size_mb", ...}``.
         reports: parity / quantization / evaluation reports.
         model_config: the model's config (``_target_`` tree), for the record.
+        test_time_augmentation: the graph's own (``MultiTaskModel.set_test_time_augmentation``:
+            ``mirror`` runs each window and its mirror image inside the graph, so a runtime
+            does nothing more; ``none``).
         complete: every check of the export passed and its files are final (``bevmtl-export``
             writes the manifest last, only then); readers refuse ``false`` (``check_complete``).
     """
@@ -178,6 +182,7 @@ def build_manifest(
         "inputs": [_spec_dict(s, f) for s, f in zip(io.inputs, frames, strict=True)],
         "outputs": [{**_spec_dict(s), **dict((classes or {}).get(s.name, {}))} for s in io.outputs],
         "tasks": {name: dict(record) for name, record in (tasks or {}).items()},
+        "test_time_augmentation": test_time_augmentation,
         "opset": opset,
         "ir_version": ir_version,
         "exporter": exporter,

@@ -532,6 +532,7 @@ def _write(
         variants=work.variants,
         reports=work.reports,
         model_config=model_config,
+        test_time_augmentation=work.model.test_time_augmentation,
     )
     work.files["manifest"] = write_manifest(work.folder, manifest)
     return manifest

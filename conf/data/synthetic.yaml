@@ -39,6 +39,12 @@ augment: null
 augment_splits: [train]
 # the frame filter counts moving points after augmentation (false: on the raw labels, before)
 filter_after_augment: true
+# stages whose windows with no real past scan (a sequence's first: its past slots repeat scan t)
+# have their moving labels ignored (255): nothing in such a window shows motion, and a motion
+# task decodes it static (tasks.motion.static_without_past). 1 window in 24 of the synthetic
+# default; the composite (data=real_composite) likewise ignores movers in its warm-up scans.
+# Add train to ignore them in training too (measured: no better, README "Training").
+unseen_motion_splits: [val, test]
 # detection labels: boxes of the classes a task asks for (Task.data_request; box_classes adds
 # classes by hand), from the boxes files (synthetic), else fitted to instances
 # (SemanticKITTI); objects with fewer points in frame t are left out

@@ -32,3 +32,6 @@ metrics_on_train: true
 # option, changeable after training (bevmtl-eval / bevmtl-export +decode.motion.threshold=0.8,
 # bevmtl-infer --decode motion.threshold=0.8)
 threshold: 0.5
+# outside training, a window whose past frames all repeat frame t (a sequence or stream start)
+# is decoded static: it shows no motion. In the network's forward pass, so in an export too.
+static_without_past: true

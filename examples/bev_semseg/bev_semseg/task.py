@@ -29,7 +29,7 @@ import numpy as np
 import numpy.typing as npt
 import torch
 import torch.nn.functional as F
-from bevmtl.tasks.base import DataRequest, Drawing, Task, cell_values
+from bevmtl.tasks.base import DataRequest, Drawing, Task, cell_values, mean_softmax_logits
 from torch import Tensor, nn
 from torchmetrics import MetricCollection
 
@@ -207,6 +207,13 @@ class BEVSemSegTask(Task):
                 f"expected logits (B, {len(self.classes)}, H, W), got {tuple(logits.shape)}"
             )
         return {"classes": logits.argmax(dim=1), "prob": logits.float().softmax(dim=1)}
+
+    def merge_mirrored(
+        self, outputs: Mapping[str, Tensor], mirrored: Mapping[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """Test-time mirroring: a cell's class does not change in the mirror, so the two views'
+        class probabilities are averaged (returned as logits)."""
+        return {"logits": mean_softmax_logits(outputs["logits"], mirrored["logits"])}
 
     # ------------------------------------------------------------------ metrics
 

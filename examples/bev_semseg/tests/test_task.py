@@ -339,3 +339,19 @@ def test_report_masks_and_export_info() -> None:
     assert info["classes"] == list(DEFAULT_CLASSES)
     assert "argmax" in info["decode"]
     assert info["learning_map"]["vehicle"][0] == 10
+
+
+# ---------------------------------------------------------------------------- test-time mirror
+
+
+def test_mirror_rule_averages_class_probabilities() -> None:
+    task = _task()
+    assert task.mirrors()
+    labels = torch.tensor([[[0, 1], [2, 1]]])
+    sure = _one_hot_logits(labels, K)  # the view that knows
+    flat = torch.zeros_like(sure)  # a view that cannot tell: 1 / K everywhere
+    merged = task.merge_mirrored({"logits": sure}, {"logits": flat})["logits"]
+    assert merged.shape == sure.shape
+    expected = (sure.softmax(1) + 1.0 / K) / 2
+    torch.testing.assert_close(merged.softmax(1), expected)
+    assert torch.equal(task.decode({"logits": merged})["classes"], labels)

@@ -1,0 +1,177 @@
+"""Test-time mirroring: the merge rules of the tasks, the model's mirrored forward, its errors."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import pytest
+import torch
+from torch import Tensor
+from torchmetrics import MetricCollection
+
+from bevmtl.geometry import BEVGrid
+from bevmtl.heads import KeypointHead, MotionSegHead
+from bevmtl.models.multitask import MultiTaskModel
+from bevmtl.tasks.base import Task, mean_softmax_logits
+from bevmtl.tasks.detection import KeypointDetectionTask, yaw_to_bin
+from bevmtl.tasks.motion import MotionSegTask
+
+#: symmetric about y = 0: 64 x 48 cells of 0.2 m (detection), 64 x 64 (the motion network's
+#: stride 32 divides it)
+GRID = BEVGrid(x_range=(0.0, 12.8), y_range=(-4.8, 4.8), resolution=0.2)
+SQUARE = BEVGrid(x_range=(0.0, 12.8), y_range=(-6.4, 6.4), resolution=0.2)
+
+
+def test_mean_softmax_logits_average_the_probabilities_by_hand() -> None:
+    third = math.log(3.0)
+    a = torch.tensor([[0.0, third]])  # p = (1/4, 3/4)
+    b = torch.tensor([[third, 0.0]])  # p = (3/4, 1/4)
+    c = torch.tensor([[0.0, 0.0]])  # p = (1/2, 1/2)
+    torch.testing.assert_close(mean_softmax_logits(a, b).softmax(1), torch.tensor([[0.5, 0.5]]))
+    torch.testing.assert_close(mean_softmax_logits(a, c).softmax(1), torch.tensor([[0.375, 0.625]]))
+    # two confident, opposite views: probabilities 1 and 0 average to 1/2, with no log 0
+    sure = mean_softmax_logits(torch.tensor([[0.0, 200.0]]), torch.tensor([[0.0, -200.0]]))
+    assert torch.isfinite(sure).all()
+    torch.testing.assert_close(sure.softmax(1), torch.tensor([[0.5, 0.5]]))
+
+
+def _motion_model() -> MultiTaskModel:
+    torch.manual_seed(0)
+    head = MotionSegHead(
+        in_channels=3, num_frames=3, encoder_widths=(4, 4, 8), joint_widths=(8, 8, 8, 8)
+    )
+    return MultiTaskModel({"motion": MotionSegTask(head)}).eval()
+
+
+def test_mirrored_motion_is_the_mean_of_both_views_and_exactly_mirror_equivariant() -> None:
+    model = _motion_model()
+    bev = torch.rand(2, 3, 3, *SQUARE.shape)
+    with torch.no_grad():
+        plain = model({"bev": bev})["motion"]["logits"].softmax(1)
+        seen_mirrored = model({"bev": bev.flip(-1)})["motion"]["logits"].softmax(1).flip(-1)
+        model.set_test_time_augmentation("mirror", SQUARE)
+        both = model({"bev": bev})["motion"]["logits"]
+        of_mirror = model({"bev": bev.flip(-1)})["motion"]["logits"]
+    assert both.shape == (2, 2, *SQUARE.shape)
+    assert not torch.allclose(plain, seen_mirrored, atol=1e-3)  # the network is not symmetric
+    torch.testing.assert_close(both.softmax(1), (plain + seen_mirrored) / 2)
+    # the mirrored model's answer to the mirror image is the mirror image of its answer
+    torch.testing.assert_close(of_mirror.softmax(1).flip(-1), both.softmax(1))
+    decoded = model.tasks["motion"].decode({"logits": both})
+    torch.testing.assert_close(decoded["prob"], ((plain + seen_mirrored) / 2)[:, 1])
+
+
+def test_training_mode_runs_the_network_once() -> None:
+    mirrored, plain = _motion_model(), _motion_model()
+    mirrored.set_test_time_augmentation("mirror", SQUARE)
+    bev = torch.rand(1, 3, 3, *SQUARE.shape)
+    with torch.no_grad():
+        for model in (mirrored, plain):
+            model.train()  # batch statistics: a doubled batch would change them
+        # the same weights, so the same outputs: training never sees the mirror
+        torch.testing.assert_close(
+            mirrored({"bev": bev})["motion"]["logits"], plain({"bev": bev})["motion"]["logits"]
+        )
+
+
+def _maps(boxes: list[tuple[float, ...]], grid: BEVGrid, bins: int = 8) -> dict[str, Tensor]:
+    """Raw outputs (batch 1) that say ``boxes`` ``(x, y, z, l, w, h, yaw, class)`` (LiDAR
+    frame, metres, radians) with certainty: centre logit 3, yaw-bin logit 5, exact regression."""
+    h, w = grid.shape
+    out = {
+        "heatmap": torch.full((1, 3, h, w), -10.0),
+        "offset": torch.zeros(1, 2, h, w),
+        "z": torch.zeros(1, 1, h, w),
+        "size": torch.zeros(1, 3, h, w),
+        "yaw_bin": torch.zeros(1, bins, h, w),
+        "yaw_res": torch.zeros(1, bins, h, w),
+    }
+    for x, y, z, length, width, height, yaw, cls in boxes:
+        u = (x - grid.x_range[0]) / grid.resolution
+        v = (y - grid.y_range[0]) / grid.resolution
+        r, c = int(u), int(v)
+        out["heatmap"][0, int(cls), r, c] = 3.0
+        out["offset"][0, :, r, c] = torch.tensor([u - r, v - c])
+        out["z"][0, 0, r, c] = z
+        out["size"][0, :, r, c] = torch.tensor([length, width, height]).log()
+        b, res = yaw_to_bin(torch.tensor([yaw]), bins)
+        out["yaw_bin"][0, int(b), r, c] = 5.0
+        out["yaw_res"][0, int(b), r, c] = float(res)
+    return out
+
+
+def test_detection_merge_maps_the_mirror_views_boxes_back_by_hand() -> None:
+    task = KeypointDetectionTask(KeypointHead(8, num_classes=3, hidden_channels=8), GRID)
+    task.set_decode_options({"score_threshold": 0.5})
+    # yaw 3.0 sits in the last bin, its mirror -3.0 in the first: the wrap is crossed
+    boxes = [(5.13, 1.37, -0.9, 4.2, 1.8, 1.5, 0.3, 0), (9.07, -2.91, -1.1, 0.8, 0.6, 1.7, 3.0, 1)]
+    mirror = [(x, -y, z, ln, wd, ht, -yaw, c) for x, y, z, ln, wd, ht, yaw, c in boxes]
+    # the framework reverses the mirrored view's columns before the task merges
+    seen = {k: v.flip(-1) for k, v in _maps(mirror, GRID).items()}
+    merged = task.merge_mirrored(_maps(boxes, GRID), seen)
+    assert {k: tuple(v.shape) for k, v in merged.items()} == {
+        k: tuple(v.shape) for k, v in seen.items()
+    }
+    found = task.as_lists(task.decode(merged))[0]
+    order = found["labels"].argsort()
+    want = torch.tensor([b[:7] for b in boxes])
+    torch.testing.assert_close(found["boxes"][order], want, atol=1e-4, rtol=0)
+    torch.testing.assert_close(found["scores"], torch.full((2,), torch.sigmoid(torch.tensor(3.0))))
+    # a view that disagrees halves the centre probability: 1/2 (sigmoid(3) + sigmoid(-10))
+    alone = task.merge_mirrored(_maps(boxes, GRID), _maps([], GRID))
+    peak = alone["heatmap"][0, 0].max().sigmoid()
+    expected = (torch.sigmoid(torch.tensor(3.0)) + torch.sigmoid(torch.tensor(-10.0))) / 2
+    torch.testing.assert_close(peak, expected)
+
+
+class _NoMirror(Task):
+    """A task that states no mirror rule (the base class default)."""
+
+    def build_targets(self, batch: Mapping[str, Any]) -> None:
+        return None
+
+    def forward(self, features: Mapping[str, Tensor] | None, batch: Mapping[str, Any]) -> dict:
+        return {"logits": batch["bev"][:, 0, :1]}
+
+    def loss(self, outputs: Mapping[str, Tensor], targets: Mapping[str, Any]) -> dict:
+        return {}
+
+    def decode(self, outputs: Mapping[str, Tensor]) -> dict[str, Tensor]:
+        return dict(outputs)
+
+    def metric_set(self) -> MetricCollection:
+        return MetricCollection({})
+
+    def update(self, metrics: MetricCollection, outputs: Any, targets: Any) -> None:
+        pass
+
+
+@pytest.mark.parametrize(
+    ("mode", "grid", "match"),
+    [
+        ("flip", GRID, r"'flip': expected one of \['none', 'mirror'\]"),
+        ("mirror", None, "needs the model's grid"),
+        (
+            "mirror",
+            BEVGrid(x_range=(0.0, 12.8), y_range=(-6.4, 3.2), resolution=0.2),
+            r"symmetric about y = 0, got y_range \[-6.4, 3.2\]",
+        ),
+    ],
+)
+def test_mirror_setting_errors(mode: str, grid: BEVGrid | None, match: str) -> None:
+    model = _motion_model()
+    with pytest.raises(ValueError, match=match):
+        model.set_test_time_augmentation(mode, grid)
+    assert model.test_time_augmentation == "none"
+
+
+def test_a_task_without_a_mirror_rule_is_named() -> None:
+    assert MotionSegTask.mirrors() and KeypointDetectionTask.mirrors()
+    assert not _NoMirror.mirrors()
+    model = MultiTaskModel({"motion": _motion_model().tasks["motion"], "plain": _NoMirror()})
+    with pytest.raises(ValueError, match=r"task\(s\) plain \(_NoMirror\) state no mirror rule"):
+        model.set_test_time_augmentation("mirror", GRID)
+    with pytest.raises(NotImplementedError, match="_NoMirror has no test-time mirror rule"):
+        _NoMirror().merge_mirrored({}, {})
