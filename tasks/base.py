@@ -69,6 +69,9 @@ __all__ = [
     "StageMetrics",
     "Task",
     "cell_values",
+    "log_add_exp",
+    "log_sigmoid",
+    "mean_sigmoid_logits",
     "mean_softmax_logits",
     "one_sample",
 ]
@@ -164,18 +167,51 @@ def cell_values(grid_map: Tensor, cells: Tensor, outside: float | bool) -> Tenso
     return torch.where(cells >= 0, picked, torch.full_like(picked, outside))
 
 
+def log_add_exp(x: Tensor, y: Tensor) -> Tensor:
+    """``log(exp(x) + exp(y))`` elementwise, as ``max + log(1 + exp(-|x - y|))``: finite for
+    any finite inputs in float16 too (an exported ``ReduceLogSumExp`` may exponentiate
+    unshifted, and ``exp`` of a log-probability below about -17 is 0 in float16)."""
+    return torch.maximum(x, y) + torch.log(1.0 + torch.exp(-(x - y).abs()))
+
+
+def log_sigmoid(x: Tensor) -> Tensor:
+    """``log(sigmoid(x))`` elementwise, as ``min(x, 0) - log(1 + exp(-|x|))``: finite in float16
+    (a plain softplus overflows there above about 11)."""
+    return torch.clamp(x, max=0.0) - torch.log(1.0 + torch.exp(-x.abs()))
+
+
 def mean_softmax_logits(a: Tensor, b: Tensor, dim: int = 1) -> Tensor:
     """Logits whose softmax over ``dim`` is the mean of ``a``'s and ``b``'s (same shape): the
     log of the averaged class probabilities, up to a constant (``log 2``) that softmax and
-    logit differences ignore. Log-sum-exp of the log-softmaxes, so no probability underflows
-    to ``log 0``; for ``Task.merge_mirrored`` of class-logit maps."""
-    both = torch.stack([a.float().log_softmax(dim), b.float().log_softmax(dim)])
-    return torch.logsumexp(both, dim=0)
+    logit differences ignore, from the log-softmaxes (``log_add_exp``), so no probability
+    underflows to ``log 0``; for ``Task.merge_mirrored`` of class-logit maps."""
+    return log_add_exp(a.float().log_softmax(dim), b.float().log_softmax(dim))
+
+
+def mean_sigmoid_logits(a: Tensor, b: Tensor) -> Tensor:
+    """Logits whose sigmoid is the mean of ``sigmoid(a)`` and ``sigmoid(b)`` (same shape):
+    ``log(mean p) - log(mean (1 - p))``, each from log-sigmoids, so a sure cell stays finite."""
+    a, b = a.float(), b.float()
+    present = log_add_exp(log_sigmoid(a), log_sigmoid(b))
+    absent = log_add_exp(log_sigmoid(-a), log_sigmoid(-b))
+    return present - absent
 
 
 def one_sample(decoded: Mapping[str, Tensor], b: int) -> dict[str, Tensor]:
     """Sample ``b``'s slice of a batched ``decode`` output (every value indexed on dim 0)."""
     return {k: v[b] for k, v in decoded.items()}
+
+
+def _parse_bool(value: Any) -> bool:
+    """A decode option's bool from a bool or the words a command line gives (``true``/``false``,
+    ``1``/``0``, ``yes``/``no``); ``ValueError`` otherwise (``bool("false")`` is true)."""
+    if isinstance(value, bool):
+        return value
+    words = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
+    key = str(value).strip().lower()
+    if key not in words:
+        raise ValueError(f"not a bool: {value!r}")
+    return words[key]
 
 
 class Task(nn.Module, abc.ABC):
@@ -279,7 +315,7 @@ class Task(nn.Module, abc.ABC):
                 )
             kind = type(known[key])
             try:
-                cast = kind(value)
+                cast = _parse_bool(value) if kind is bool else kind(value)
             except (TypeError, ValueError):
                 raise ValueError(
                     f"{type(self).__name__} decode option {key}={value!r}: not a {kind.__name__}"

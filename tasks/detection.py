@@ -32,7 +32,7 @@ from torchmetrics import MetricCollection
 
 from bevmtl.geometry import BEVGrid
 
-from .base import DataRequest, Drawing, Task, mean_softmax_logits
+from .base import DataRequest, Drawing, Task, mean_sigmoid_logits, mean_softmax_logits
 from .detection_metrics import BEVIoUAP, CenterDistanceAP
 
 __all__ = ["KeypointDetectionTask", "gaussian_radius", "yaw_to_bin"]
@@ -430,27 +430,32 @@ class KeypointDetectionTask(Task):
         Mirroring across the grid's centre line puts a centre at sub-cell lateral offset ``o``
         (cells, ``[0, 1)``) of reversed column ``W - 1 - c`` at ``1 - o`` of column ``c``, and
         turns a heading ``yaw`` into ``-yaw``: yaw bin ``i`` into bin ``N_b - 1 - i`` with
-        residual ``-r`` (``bin_to_yaw``: ``-pi + (i + 0.5 + r) * 2 pi / N_b``). The heatmaps
-        and yaw bins are averaged as probabilities (sigmoid, softmax) and returned as logits;
-        offsets, heights, log sizes and residuals as values.
+        residual ``-r`` (``bin_to_yaw``: ``-pi + (i + 0.5 + r) * 2 pi / N_b``). Heatmaps and
+        yaw bins average as probabilities (sigmoid, softmax; returned as logits). A regression
+        is trained only where its view saw a centre (offsets, height, size), and a residual
+        only in the bin it chose, so each view's value is weighted by its centre probability
+        (the largest over classes), times its bin probability for the residuals: a view that
+        sees nothing there adds nothing.
+        The keys keep ``outputs``' order (an export's outputs are bound in that order).
         """
         m = dict(mirrored)
         offset = m["offset"]
         m["offset"] = torch.cat([offset[:, :1], 1.0 - offset[:, 1:]], dim=1)
         m["yaw_bin"] = m["yaw_bin"].flip(1)
         m["yaw_res"] = -m["yaw_res"].flip(1)
-        a, b = outputs["heatmap"].float(), m["heatmap"].float()
-        # logit of the mean probability: log(mean sigmoid) - log(mean (1 - sigmoid)), each a
-        # log-sum-exp of log-sigmoids, so a confident centre does not saturate to log 0
-        present = torch.logsumexp(torch.stack([-F.softplus(-a), -F.softplus(-b)]), dim=0)
-        absent = torch.logsumexp(torch.stack([-F.softplus(a), -F.softplus(b)]), dim=0)
-        merged = {
-            key: (outputs[key].float() + m[key].float()) / 2
-            for key in ("offset", "z", "size", "yaw_res")
-        }
-        merged["heatmap"] = present - absent
+
+        def weighted(key: str, wa: Tensor, wb: Tensor) -> Tensor:
+            return (wa * outputs[key].float() + wb * m[key].float()) / (wa + wb).clamp_min(1e-6)
+
+        centre_a = outputs["heatmap"].float().sigmoid().amax(dim=1, keepdim=True)
+        centre_b = m["heatmap"].float().sigmoid().amax(dim=1, keepdim=True)
+        bin_a = outputs["yaw_bin"].float().softmax(dim=1)
+        bin_b = m["yaw_bin"].float().softmax(dim=1)
+        merged = {key: weighted(key, centre_a, centre_b) for key in ("offset", "z", "size")}
+        merged["yaw_res"] = weighted("yaw_res", centre_a * bin_a, centre_b * bin_b)
+        merged["heatmap"] = mean_sigmoid_logits(outputs["heatmap"], m["heatmap"])
         merged["yaw_bin"] = mean_softmax_logits(outputs["yaw_bin"], m["yaw_bin"])
-        return merged
+        return {key: merged[key] for key in outputs}
 
     def export_info(self) -> dict[str, Any]:
         return {

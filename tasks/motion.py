@@ -255,8 +255,12 @@ class MotionSegTask(Task):
         static_without_past: outside training, a window whose past frames all equal frame t
             (a sequence or stream start, where the padding repeats the scan) is decoded static
             in every cell: nothing in it can show motion, so a cell called moving there is
-            called so from its look alone. Part of ``forward`` (so of an exported graph); for a
-            ``T >= 2`` head only; false keeps the network's own answer.
+            called so from its look alone. For a ``T >= 2`` head only; false keeps the
+            network's own answer. A decode option (``bevmtl-eval
+            +decode.motion.static_without_past=false``), but applied in ``forward``, so an
+            export holds the value it was exported with (its manifest records it). It tests
+            the frames bit for bit rather than the windows' ``padded`` flags, which the graph
+            does not see; every path builds a padded slot as a copy of the scan it repeats.
 
     Metrics (``metric_set``): ``bev_iou``, ``bev_iou_skip_empty``, ``point_iou``,
     ``point_iou_in_grid`` (logged as ``<stage>/<task>/<name>``).
@@ -405,7 +409,7 @@ class MotionSegTask(Task):
         self._threshold = t
 
     def decode_options(self) -> dict[str, Any]:
-        return {"threshold": self.threshold}
+        return {"threshold": self.threshold, "static_without_past": self.static_without_past}
 
     @torch.no_grad()
     def decode(self, outputs: Mapping[str, Tensor]) -> dict[str, Tensor]:
@@ -500,7 +504,9 @@ class MotionSegTask(Task):
             "classes": ["static", "moving"],
             "decode": (
                 "moving where logit_moving - logit_static > ln(t / (1 - t)) per cell, t = "
-                "decode_options.threshold (0.5: argmax); points take their cell's"
+                "decode_options.threshold (0.5: argmax); points take their cell's; with "
+                "decode_options.static_without_past, a window whose past frames equal frame t "
+                "is static everywhere (in the graph)"
             ),
             "point_labels": {"static": RAW_STATIC, "moving": RAW_MOVING},
         }

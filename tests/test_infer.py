@@ -200,7 +200,7 @@ def test_from_export_applies_the_manifest_operating_point(export_dir: Path, tmp_
     assert StreamingSegmenter.from_export(export_dir).tasks["motion"].threshold == 0.5
     copy = Path(shutil.copytree(export_dir, tmp_path / "export"))
     manifest = json.loads((copy / "manifest.json").read_text(encoding="utf-8"))
-    assert manifest["tasks"]["motion"]["decode_options"] == {"threshold": 0.5}
+    assert manifest["tasks"]["motion"]["decode_options"]["threshold"] == 0.5
     manifest["tasks"]["motion"]["decode_options"] = {"threshold": 0.85}
     (copy / "manifest.json").write_text(json.dumps(manifest), encoding="utf-8")
     assert StreamingSegmenter.from_export(copy).tasks["motion"].threshold == 0.85

@@ -321,10 +321,17 @@ def test_decode_options_cast_validate_and_name_the_choices():
     from bevmtl.models.multitask import MultiTaskModel
 
     task = MotionSegTask(StandInHead())
-    assert task.decode_options() == {"threshold": 0.5}
+    assert task.decode_options() == {"threshold": 0.5, "static_without_past": True}
     task.set_decode_options({"threshold": "0.8"})  # a command line gives strings
-    assert task.threshold == 0.8 and task.decode_options() == {"threshold": 0.8}
-    with pytest.raises(ValueError, match=r"no decode option 'thresh'; it has \['threshold'\]"):
+    assert task.threshold == 0.8 and task.decode_options()["threshold"] == 0.8
+    task.set_decode_options({"static_without_past": "false"})  # not bool("false")
+    assert task.static_without_past is False
+    task.set_decode_options({"static_without_past": "1"})
+    assert task.static_without_past is True
+    with pytest.raises(ValueError, match="static_without_past='maybe': not a bool"):
+        task.set_decode_options({"static_without_past": "maybe"})
+    known = r"\['static_without_past', 'threshold'\]"
+    with pytest.raises(ValueError, match=rf"no decode option 'thresh'; it has {known}"):
         task.set_decode_options({"thresh": 0.3})
     with pytest.raises(ValueError, match="threshold='high': not a float"):
         task.set_decode_options({"threshold": "high"})

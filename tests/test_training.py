@@ -234,3 +234,21 @@ def test_unseen_motion_is_ignored_in_the_chosen_splits_only(
                 assert torch.equal(a[key], b[key])
     with pytest.raises(ValueError, match=r"data\.unseen_motion_splits"):
         BEVDataModule(str(tiny_root), unseen_motion_splits=["training"])
+
+
+@pytest.mark.parametrize(
+    ("data", "splits"),
+    [("synthetic", ["val", "test"]), ("semantickitti", []), ("real_composite", [])],
+)
+def test_which_data_configs_ignore_unseen_motion(
+    data: str, splits: list[str], compose_cfg: Any, tmp_path: Path
+) -> None:
+    """The synthetic default scores motion where its windows can show it (its first window of
+    24 repeats one scan); SemanticKITTI scores every scan as semantic-kitti-api does, and the
+    composite labels its warm-up movers itself. Instantiated: the module gets the value."""
+    from hydra.utils import instantiate
+
+    cfg = compose_cfg("train", [f"data={data}", "data.root=somewhere"], tmp_path)
+    assert list(cfg.data.unseen_motion_splits) == splits
+    if data != "real_composite":  # its factory reads ROOT/composite.json
+        assert list(instantiate(cfg.data).unseen_motion_splits) == splits

@@ -14,7 +14,13 @@ from torchmetrics import MetricCollection
 from bevmtl.geometry import BEVGrid
 from bevmtl.heads import KeypointHead, MotionSegHead
 from bevmtl.models.multitask import MultiTaskModel
-from bevmtl.tasks.base import Task, mean_softmax_logits
+from bevmtl.tasks.base import (
+    Task,
+    log_add_exp,
+    log_sigmoid,
+    mean_sigmoid_logits,
+    mean_softmax_logits,
+)
 from bevmtl.tasks.detection import KeypointDetectionTask, yaw_to_bin
 from bevmtl.tasks.motion import MotionSegTask
 
@@ -35,6 +41,29 @@ def test_mean_softmax_logits_average_the_probabilities_by_hand() -> None:
     sure = mean_softmax_logits(torch.tensor([[0.0, 200.0]]), torch.tensor([[0.0, -200.0]]))
     assert torch.isfinite(sure).all()
     torch.testing.assert_close(sure.softmax(1), torch.tensor([[0.5, 0.5]]))
+
+
+def test_mean_sigmoid_logits_and_the_float16_safe_pieces_by_hand() -> None:
+    third = math.log(3.0)  # sigmoid: 3/4; -third: 1/4
+    merged = mean_sigmoid_logits(
+        torch.tensor([third, third, 0.0]), torch.tensor([-third, 0.0, 0.0])
+    )
+    torch.testing.assert_close(merged.sigmoid(), torch.tensor([0.5, 0.625, 0.5]))
+    far = mean_sigmoid_logits(torch.tensor([60.0]), torch.tensor([60.0]))
+    torch.testing.assert_close(far, torch.tensor([60.0]))  # sure views stay sure and finite
+    # in float16 (a TensorRT FP16 engine) neither piece exponentiates anything large
+    x = torch.tensor([-30.0, 0.0, 11.5, -200.0], dtype=torch.float16)
+    y = torch.tensor([0.0, 0.0, -11.5, -200.0], dtype=torch.float16)
+    got = log_add_exp(x, y)
+    assert got.dtype == torch.float16 and torch.isfinite(got).all()
+    torch.testing.assert_close(
+        got.float(), torch.logaddexp(x.float(), y.float()), atol=2e-2, rtol=1e-3
+    )
+    sig = log_sigmoid(x)
+    assert torch.isfinite(sig).all()
+    torch.testing.assert_close(
+        sig.float(), torch.nn.functional.logsigmoid(x.float()), atol=2e-2, rtol=1e-3
+    )
 
 
 def _motion_model() -> MultiTaskModel:
@@ -119,11 +148,17 @@ def test_detection_merge_maps_the_mirror_views_boxes_back_by_hand() -> None:
     want = torch.tensor([b[:7] for b in boxes])
     torch.testing.assert_close(found["boxes"][order], want, atol=1e-4, rtol=0)
     torch.testing.assert_close(found["scores"], torch.full((2,), torch.sigmoid(torch.tensor(3.0))))
-    # a view that disagrees halves the centre probability: 1/2 (sigmoid(3) + sigmoid(-10))
+    # a view that sees nothing halves the centre probability, 1/2 (sigmoid(3) + sigmoid(-10)),
+    # and leaves the box as the other view has it: regressions are weighted by each view's
+    # centre (and bin) probability, so its untrained zeros weigh sigmoid(-10) / sigmoid(3)
     alone = task.merge_mirrored(_maps(boxes, GRID), _maps([], GRID))
     peak = alone["heatmap"][0, 0].max().sigmoid()
     expected = (torch.sigmoid(torch.tensor(3.0)) + torch.sigmoid(torch.tensor(-10.0))) / 2
     torch.testing.assert_close(peak, expected)
+    task.set_decode_options({"score_threshold": 0.45})
+    kept = task.as_lists(task.decode(alone))[0]
+    torch.testing.assert_close(kept["boxes"][kept["labels"].argsort()], want, atol=2e-3, rtol=0)
+    assert list(alone) == list(_maps([], GRID))  # the head's output order, for an export
 
 
 class _NoMirror(Task):

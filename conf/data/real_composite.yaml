@@ -17,3 +17,5 @@ train_split: val
 val_split: val
 test_split: val
 min_moving_points: 0
+# every scan is scored: the composite labels its movers 0 (ignored) in its warm-up scans itself
+unseen_motion_splits: []

@@ -6,6 +6,8 @@ defaults:
 
 root: ???
 synthetic: null
+# every scan is scored, the first of a sequence too, as semantic-kitti-api does
+unseen_motion_splits: []
 splits: null
 train_split: train
 val_split: val
