@@ -48,6 +48,7 @@ from bevmtl.data.motion import compensate, relative_transform
 from bevmtl.data.semantickitti import SemanticKITTISequence, Window, load_window
 from bevmtl.data.visibility import RangeImage
 from bevmtl.geometry import BEVGrid
+from bevmtl.models.multitask import TEST_TIME_AUGMENTATIONS
 
 
 def evidence_counts(
@@ -159,7 +160,7 @@ def main() -> None:
     )
     p.add_argument("--instances", action="store_true", help="moving objects without evidence")
     p.add_argument(
-        "--tta", choices=("none", "mirror"), default="none", help="test-time augmentation"
+        "--tta", choices=TEST_TIME_AUGMENTATIONS, default="none", help="test-time augmentation"
     )
     args = p.parse_args()
     if args.instances:

@@ -180,7 +180,7 @@ class _NoMirror(Task):
         return MetricCollection({})
 
     def update(self, metrics: MetricCollection, outputs: Any, targets: Any) -> None:
-        pass
+        """Nothing to accumulate: no metric."""
 
 
 @pytest.mark.parametrize(

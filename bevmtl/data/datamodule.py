@@ -340,9 +340,8 @@ class WindowDataset(Dataset[dict[str, Any]]):
             padded = arrays["padded"]
             if self.ignore_unseen_motion and len(padded) > 1 and bool(np.all(padded[1:])):
                 # after the cache: a cached sample keeps the labels as the files have them
-                motion = np.where(motion == MOVING, IGNORE, motion).astype(motion.dtype)
-                point_motion = np.where(point_motion == MOVING, IGNORE, point_motion).astype(
-                    point_motion.dtype
+                motion, point_motion = (
+                    np.where(a == MOVING, IGNORE, a).astype(a.dtype) for a in (motion, point_motion)
                 )
             sample["motion"] = torch.from_numpy(motion.astype(np.int64))
             sample["point_motion"] = torch.from_numpy(point_motion)
