@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -51,6 +52,48 @@ def test_core_dependencies_are_lower_bounds():
         assert "==" not in dep, f"{dep}: pin exact versions only in constraints-dev.txt"
     pins = (ROOT / "constraints-dev.txt").read_text()
     assert "torch==2.13.0" in pins
+
+
+def _pins() -> dict[str, str]:
+    """``constraints-dev.txt`` as {normalised name: version}; every entry is ``name==version``."""
+    pins = {}
+    for number, line in enumerate((ROOT / "constraints-dev.txt").read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        name, sep, version = line.partition("==")
+        assert sep and version, f"constraints-dev.txt line {number}: {line!r} is not name==version"
+        key = re.sub(r"[-_.]+", "-", name).lower()
+        assert key not in pins, f"constraints-dev.txt line {number}: {name} is pinned twice"
+        pins[key] = version
+    return pins
+
+
+@pytest.mark.skipif(
+    Path(sys.prefix).resolve() != (ROOT / ".venv").resolve(),
+    reason="checks the development .venv that dev.py builds from constraints-dev.txt",
+)
+def test_the_development_environment_is_pinned_whole():
+    """Every distribution in .venv (but the project's own and pip's tools) has a pin, and the
+    pin is what is installed: a clean clone builds the same environment."""
+    from importlib import metadata
+
+    pins = _pins()
+    installed = {
+        re.sub(r"[-_.]+", "-", d.metadata["Name"]).lower(): d.version
+        for d in metadata.distributions()
+    }
+    own = {name for name in installed if name.startswith("bevmtl")}
+    tools = {"pip", "setuptools", "wheel"}
+    unpinned = sorted(set(installed) - set(pins) - own - tools)
+    assert not unpinned, f"constraints-dev.txt lacks pins for {unpinned}"
+    # a pin without a local label (torch==2.13.0) matches the build pip took (2.13.0+cpu)
+    differ = {
+        n: (pins[n], v)
+        for n, v in installed.items()
+        if n in pins and pins[n] not in (v, v.partition("+")[0])
+    }
+    assert not differ, f"constraints-dev.txt pins differ from .venv (pin, installed): {differ}"
 
 
 def test_importing_heads_loads_no_training_stack():
