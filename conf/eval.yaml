@@ -19,6 +19,9 @@ split: val            # a split of data.splits
 # operating point: task -> decode option -> value, changed from the checkpoint's; each task
 # lists its own (Task.decode_options, see conf/task/), e.g. +decode.<task>.threshold=0.8
 decode: {}
+# operating-point sweep: task -> decode option -> values, each scored in the same pass as the
+# evaluation (sweep.md, sweep.json), e.g. '+sweep.<task>.threshold=[0.5,0.7,0.9]'
+sweep: {}
 # test-time augmentation: none, or mirror (each window and its mirror image across the grid's
 # centre line, y -> -y, averaged by every task's rule; twice the network's time; needs a grid
 # symmetric about y = 0)

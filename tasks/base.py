@@ -302,6 +302,12 @@ class Task(nn.Module, abc.ABC):
         read and apply them."""
         return {}
 
+    def forward_decode_options(self) -> tuple[str, ...]:
+        """The names among ``decode_options`` that act in ``forward`` rather than in ``decode``
+        (default: none). Whoever changes one of them must run the network again before decoding
+        (``bevmtl-eval``'s operating-point sweep does); the others change ``decode`` alone."""
+        return ()
+
     def set_decode_options(self, options: Mapping[str, Any]) -> None:
         """Change ``decode_options`` by name: each value is cast to the current value's type and
         set as an attribute (a subclass validates it in a property setter). ``ValueError``, one

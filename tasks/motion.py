@@ -411,6 +411,9 @@ class MotionSegTask(Task):
     def decode_options(self) -> dict[str, Any]:
         return {"threshold": self.threshold, "static_without_past": self.static_without_past}
 
+    def forward_decode_options(self) -> tuple[str, ...]:
+        return ("static_without_past",)  # applied to the logits in forward
+
     @torch.no_grad()
     def decode(self, outputs: Mapping[str, Tensor]) -> dict[str, Tensor]:
         """``{"moving": (B, H, W) bool (moving probability > threshold; argmax at 0.5),

@@ -5,6 +5,7 @@ parked, written in the SemanticKITTI layout and scored as bevmtl-eval's predicti
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -463,6 +464,7 @@ def test_cli_runs_scores_a_sweep_and_the_report_adds_it(
     for key, value in expected.items():
         assert record[key] == pytest.approx(value, nan_ok=True)
     assert not (sweep / "1" / "real_composite.json").exists()
+    assert record["tta"] == "none" and record["decode"] == {}
     runs = {r.job: r for r in collect(sweep)}
     assert runs[0].metrics["best_model_score"] == 0.5
     assert runs[0].metrics["real/fp_per_scan"] == pytest.approx(expected["real/fp_per_scan"])
@@ -475,3 +477,19 @@ def test_cli_runs_scores_a_sweep_and_the_report_adds_it(
     with pytest.raises(SystemExit):
         main(["runs", str(root), str(tmp_path)])
     assert "neither a training run" in capsys.readouterr().err
+
+    # another operating point: a higher threshold marks a subset of the points moving
+    assert main(["runs", str(root), str(sweep / "0"), "--decode", "motion.threshold=0.9"]) == 0
+    strict = json.loads((sweep / "0" / "real_composite.json").read_text())
+    assert strict["decode"] == {"motion": {"threshold": "0.9"}}
+    at_09 = real_metrics(root, score_predictions(root, preds, grid))
+    assert strict["real/fp_per_scan"] == pytest.approx(at_09["real/fp_per_scan"])
+    assert strict["real/fp_per_scan"] <= expected["real/fp_per_scan"]
+    assert strict["real/recall"] <= expected["real/recall"] or math.isnan(expected["real/recall"])
+    capsys.readouterr()
+    assert main(["runs", str(root), str(sweep / "0"), "--decode", "motion.thresh=0.9"]) == 0
+    assert "skipped: decode: MotionSegTask has no decode option 'thresh'" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as bad:
+        main(["runs", str(root), str(sweep / "0"), "--decode", "motion.threshold"])
+    assert bad.value.code == 2
+    assert "--decode takes TASK.OPTION=VALUE" in capsys.readouterr().err

@@ -13,7 +13,7 @@ import contextlib
 import os
 import sys
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import TYPE_CHECKING
 
 from bevmtl.errors import BEVMTLError
@@ -21,7 +21,14 @@ from bevmtl.errors import BEVMTLError
 if TYPE_CHECKING:
     from omegaconf import DictConfig
 
-__all__ = ["EXIT_ERROR", "TRACEBACK_ENV", "cli_errors", "compose_config", "error_message"]
+__all__ = [
+    "EXIT_ERROR",
+    "TRACEBACK_ENV",
+    "cli_errors",
+    "compose_config",
+    "error_message",
+    "parse_decode_options",
+]
 
 # A third-party deprecation notice that Lightning prints on the first batch of every run; it says
 # nothing to a user of these tools and would break the one-line error contract on stderr.
@@ -96,3 +103,19 @@ def compose_config(name: str, overrides: Sequence[str]) -> DictConfig:
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="bevmtl.conf", version_base="1.3"):
         return compose(name, overrides=list(overrides))
+
+
+def parse_decode_options(
+    items: Sequence[str], error: Callable[[str], object]
+) -> dict[str, dict[str, str]]:
+    """``--decode TASK.OPTION=VALUE`` arguments as task -> option -> value (strings; the task's
+    ``set_decode_options`` casts them). ``error`` (an argparse parser's) gets one line for an
+    argument of another form."""
+    decode: dict[str, dict[str, str]] = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        task, dot, option = key.partition(".")
+        if not (eq and dot and task and option and value):
+            error(f"--decode takes TASK.OPTION=VALUE, got {item!r}")
+        decode.setdefault(task, {})[option] = value
+    return decode

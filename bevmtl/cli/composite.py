@@ -32,7 +32,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from bevmtl.cli.common import cli_errors, compose_config
+from bevmtl.cli.common import cli_errors, compose_config, parse_decode_options
 from bevmtl.data.real_composite import (
     CompositeScore,
     build_real_composite,
@@ -101,6 +101,14 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("none", "mirror"),
         default="none",
         help="test-time augmentation of the predictions (bevmtl-eval tta=; default none)",
+    )
+    r.add_argument(
+        "--decode",
+        action="append",
+        default=[],
+        metavar="TASK.OPTION=VALUE",
+        help="score at another operating point (repeatable; bevmtl-eval +decode.TASK.OPTION=), "
+        "e.g. TASK.threshold=0.9; recorded in RUN/" + REAL_METRICS,
     )
     return p
 
@@ -254,13 +262,24 @@ def _run_folders(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
 
 
 def score_runs(
-    root: str | os.PathLike[str], runs: Sequence[str | os.PathLike[str]], tta: str = "none"
+    root: str | os.PathLike[str],
+    runs: Sequence[str | os.PathLike[str]],
+    tta: str = "none",
+    decode: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> list[tuple[Path, dict[str, float] | str]]:
     """Predict and score the composite at ``root`` with each run's best checkpoint (``tta``:
-    its test-time augmentation, ``none`` or ``mirror``); write each run's ``real_metrics`` to
-    ``RUN/real_composite.json`` (atomically) and return them, or for a run that could not be
-    scored (no best checkpoint, a checkpoint that does not load) why."""
+    its test-time augmentation, ``none`` or ``mirror``; ``decode``: task -> decode option ->
+    value, an operating point other than the checkpoint's); write each run's ``real_metrics``
+    to ``RUN/real_composite.json`` (atomically, with the settings it was scored at) and return
+    them, or for a run that could not be scored (no best checkpoint, a checkpoint that does not
+    load, a decode option it lacks) why."""
     read_composite_info(root)  # a missing or unbuilt composite fails before any model is loaded
+    decode = {str(t): dict(o) for t, o in (decode or {}).items()}
+    overrides = [f"tta={tta}"] + [
+        f"+decode.{task}.{option}={value}"
+        for task, options in decode.items()
+        for option, value in options.items()
+    ]
     done: list[tuple[Path, dict[str, float] | str]] = []
     for run in _run_folders(runs):
         ckpt = _best_checkpoint(run)
@@ -268,12 +287,18 @@ def score_runs(
             done.append((run, "no best checkpoint"))
             continue
         try:
-            scores = evaluate_on_composite(ckpt, root, run / "real_composite", [f"tta={tta}"])
+            scores = evaluate_on_composite(ckpt, root, run / "real_composite", overrides)
         except BEVMTLError as err:  # one bad run does not stop the sweep's others
             done.append((run, " ".join(str(err).split())))
             continue
         metrics = real_metrics(root, scores)
-        record = {**metrics, "checkpoint": str(ckpt), "composite": str(root), "tta": tta}
+        record = {
+            **metrics,
+            "checkpoint": str(ckpt),
+            "composite": str(root),
+            "tta": tta,
+            "decode": decode,
+        }
         atomic_write_text(run / REAL_METRICS, json.dumps(record, indent=2) + "\n")
         done.append((run, metrics))
     return done
@@ -282,7 +307,8 @@ def score_runs(
 @cli_errors("bevmtl-composite")
 def main(argv: list[str] | None = None) -> int:
     """Run ``bevmtl-composite``; returns the exit status (argument errors exit with status 2)."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     if args.command == "build":
         if Path(args.root).exists() and not args.overwrite:  # before any source is read
             raise BEVMTLError(f"{args.root} already exists (pass --overwrite to replace it)")
@@ -312,7 +338,8 @@ def main(argv: list[str] | None = None) -> int:
     elif args.command == "runs":
         print("| run | moving IoU | moving recall | FP/scan in grid | FP/scan, no persons |")
         print("|---|---|---|---|---|")
-        for run, m in score_runs(args.root, args.runs, args.tta):
+        decode = parse_decode_options(args.decode, parser.error)
+        for run, m in score_runs(args.root, args.runs, args.tta, decode):
             if isinstance(m, str):
                 print(f"| {run} | skipped: {m} | | | |", flush=True)
                 continue

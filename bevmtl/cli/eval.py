@@ -13,12 +13,21 @@ semantic-kitti-api's ``evaluate_mos.py`` reads).
 The metrics table is printed and saved as ``metrics.json`` and ``metrics.md``; ``plots/`` gets the
 moving IoU per sequence and per frame, the confusion matrix and ``per_frame.csv``
 (``bevmtl.report``).
+
+An operating-point sweep scores other values of a decode option in the same pass:
+
+    bevmtl-eval ckpt_path=... '+sweep.motion.threshold=[0.5,0.7,0.8,0.9]'
+
+Each value's metrics (``Task.update`` and ``Task.summarize`` with that value, every other option
+as it is) go to ``sweep.md`` and ``sweep.json``. The network runs once per batch for options that
+act in ``decode``, and once per value for those a task lists in ``forward_decode_options``.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -57,6 +66,7 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     model, ckpt_cfg, datamodule = load_with_data(cfg.ckpt_path, cfg.data, trusted)
     apply_decode_options(model, cfg.get("decode"), "decode")
     apply_test_time_augmentation(model, cfg.get("tta"), datamodule.grid, "tta")
+    sweep = SweepPlan.from_config(model, cfg.get("sweep"), "sweep")
     module = BEVMTLModule(model, optimizer=torch.optim.SGD, run_config=ckpt_cfg)
     split = cfg.split
     if split not in datamodule.splits:
@@ -73,10 +83,16 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
     results = trainer.test(module, datamodule=datamodule, verbose=False)
     metrics = {k.replace("test/", f"{split}/", 1): float(v) for k, v in results[0].items()}
     root = Path(cfg.predictions_dir) if cfg.write_predictions else None
-    n, reports = _write_predictions(module, datamodule, root)
+    n, reports = _write_predictions(module, datamodule, root, sweep)
     if root is not None:
         log.info("wrote %d prediction files under %s", n, root)
     out = Path(cfg.paths.output_dir)
+    if sweep.entries:
+        rows = sweep.summarize(module.model)
+        atomic_write_text(out / "sweep.json", json.dumps(rows, indent=2))
+        sweep_table = _sweep_table(rows)
+        atomic_write_text(out / "sweep.md", sweep_table + "\n")
+        print(sweep_table)
     for name, stats in reports.items():
         if len(stats):
             folder = out / "plots" if len(reports) == 1 else out / "plots" / name
@@ -94,7 +110,7 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
 
 
 def _write_predictions(
-    module: Any, datamodule: Any, root: Path | None
+    module: Any, datamodule: Any, root: Path | None, sweep: SweepPlan | None = None
 ) -> tuple[int, dict[str, FrameStatsAccumulator]]:
     """Run the model over the test split; every task decodes each window (``Task.decode``),
     adds it to the per-frame report where it gives one (``Task.report_masks``) and, when
@@ -103,6 +119,8 @@ def _write_predictions(
 
     Per-point outputs cover every point of the file (``raw_point_cells``): points the reader
     dropped as non-finite get the cell index -1, like points outside the grid.
+
+    ``sweep``, if given, accumulates its values' metrics from the same batches.
 
     Returns ``(number of files written, task name -> per-frame statistics)``.
     """
@@ -129,7 +147,127 @@ def _write_predictions(
                     cells = raw_point_cells(batch["point_cells"][b], meta)
                     points = task.point_outputs(one, cells)
                     n += len(task.write_predictions(one, points, meta, root))
+            if sweep is not None:
+                sweep.update(module.model, batch, outputs)
     return n, reports
+
+
+class SweepPlan:
+    """Other values of decode options, scored from the same batches as the evaluation.
+
+    ``entries``: ``(task, option, values)``, each value already cast by the task's own
+    ``set_decode_options``; ``metrics[(task, option, i)]``: the task's ``metric_set()`` of the
+    i-th value.
+    """
+
+    def __init__(self, entries: Sequence[tuple[str, str, list[Any]]], model: Any) -> None:
+        tasks = dict(model.named_tasks())
+        self.entries = list(entries)
+        self.metrics = {
+            (name, option, i): tasks[name].metric_set()
+            for name, option, values in self.entries
+            for i in range(len(values))
+        }
+
+    @classmethod
+    def from_config(cls, model: Any, sweep: Any, where: str) -> SweepPlan:
+        """``sweep`` (task -> decode option -> list of values, e.g. ``eval.yaml``'s ``sweep``;
+        ``None`` or empty: nothing to sweep). ``ConfigError`` naming ``where``, the task and the
+        option for an unknown task or option, a value the option refuses, or no list."""
+        from omegaconf import DictConfig, ListConfig, OmegaConf
+
+        if isinstance(sweep, DictConfig | ListConfig):
+            sweep = OmegaConf.to_container(sweep, resolve=True)
+        if not sweep:
+            return cls([], model)
+        if not isinstance(sweep, Mapping) or any(
+            not isinstance(v, Mapping) for v in sweep.values()
+        ):
+            raise ConfigError(f"{where}: expected task -> {{option: [values]}}, got {sweep!r}")
+        tasks = dict(model.named_tasks())
+        entries = []
+        for name, options in sweep.items():
+            if name not in tasks:
+                raise ConfigError(
+                    f"{where}.{name}: the model has no task {name!r}; it has {sorted(tasks)}"
+                )
+            task = tasks[name]
+            for option, values in options.items():
+                if isinstance(values, str) or not isinstance(values, Sequence) or not values:
+                    raise ConfigError(
+                        f"{where}.{name}.{option}: expected a non-empty list of values, "
+                        f"got {values!r}"
+                    )
+                before = task.decode_options()
+                cast = []
+                try:
+                    for value in values:
+                        task.set_decode_options({option: value})
+                        cast.append(task.decode_options()[option])
+                except ValueError as err:
+                    raise ConfigError(f"{where}.{name}: {err}") from None
+                finally:  # the evaluation itself decodes with the task's own value
+                    if option in before:
+                        task.set_decode_options({option: before[option]})
+                entries.append((str(name), str(option), cast))
+        return cls(entries, model)
+
+    @torch.no_grad()
+    def update(self, model: Any, batch: Mapping[str, Any], outputs: Mapping[str, Any]) -> None:
+        """Add one batch: every value of every entry, set on its task for ``Task.update`` and
+        then put back; the network runs again only for a task's ``forward_decode_options``."""
+        tasks = dict(model.named_tasks())
+        for name, option, values in self.entries:
+            task = tasks[name]
+            targets = task.build_targets(batch)
+            if targets is None:
+                continue
+            before = task.decode_options()[option]
+            try:
+                for i, value in enumerate(values):
+                    task.set_decode_options({option: value})
+                    out = outputs[name]
+                    if option in task.forward_decode_options():
+                        out = model(batch)[name]
+                    task.update(self.metrics[(name, option, i)], out, targets)
+            finally:
+                task.set_decode_options({option: before})
+
+    def summarize(self, model: Any) -> list[dict[str, Any]]:
+        """``[{"task", "option", "value", "metrics": {name: float}}]`` in the plan's order."""
+        tasks = dict(model.named_tasks())
+        rows = []
+        for name, option, values in self.entries:
+            for i, value in enumerate(values):
+                figures = tasks[name].summarize(self.metrics[(name, option, i)])
+                rows.append(
+                    {
+                        "task": name,
+                        "option": option,
+                        "value": value,
+                        "metrics": {k: float(v) for k, v in sorted(figures.items())},
+                    }
+                )
+        return rows
+
+
+def _sweep_table(rows: list[dict[str, Any]]) -> str:
+    """One Markdown table per swept (task, option): a row per value, a column per metric."""
+    tables = []
+    keys = list(dict.fromkeys((r["task"], r["option"]) for r in rows))
+    for name, option in keys:
+        mine = [r for r in rows if (r["task"], r["option"]) == (name, option)]
+        columns = list(mine[0]["metrics"])
+        lines = [
+            f"| {name}.{option} | " + " | ".join(columns) + " |",
+            "|---|" + "---|" * len(columns),
+        ]
+        lines += [
+            f"| {r['value']} | " + " | ".join(f"{r['metrics'][c]:.4f}" for c in columns) + " |"
+            for r in mine
+        ]
+        tables.append("\n".join(lines))
+    return "\n\n".join(tables)
 
 
 def _table(metrics: dict[str, float]) -> str:

@@ -50,7 +50,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bevmtl.cli.common import cli_errors
+from bevmtl.cli.common import cli_errors, parse_decode_options
 from bevmtl.data.semantickitti import (
     DataError,
     SemanticKITTISequence,
@@ -235,13 +235,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--limit must be >= 0, got {args.limit}")
     if args.export is not None and args.tta != "none":
         ap.error("--tta applies to --ckpt; an export's graph has its own (bevmtl-export tta=)")
-    decode: dict[str, dict[str, str]] = {}
-    for item in args.decode:
-        key, eq, value = item.partition("=")
-        task, dot, option = key.partition(".")
-        if not (eq and dot and task and option and value):
-            ap.error(f"--decode takes TASK.OPTION=VALUE, got {item!r}")
-        decode.setdefault(task, {})[option] = value
+    decode = parse_decode_options(args.decode, ap.error)
     summary = None
     if args.out is not None:
         summary = _Summary(
