@@ -1,0 +1,141 @@
+"""What asking for motion in two consecutive windows would do to a motion model: an analysis,
+not a product feature.
+
+Window t's moving probability (BEV, frame t) is compared with window t-1's, carried into frame t
+with the two scans' poses (each cell centre of frame t is mapped into frame t-1 and takes the
+cell it lands in; cells that land outside get 0) and widened by a k x k maximum filter (k cells:
+how far an object may have moved in one scan, 10 Hz). A cell stays moving where both exceed the
+threshold, i.e. where ``min(p_t, max_k(p_(t-1)))`` does. Windows t < 2 keep their own answer
+(window 0 repeats one scan and is decoded static; window 1's predecessor is window 0).
+
+Scored as ``bevmtl-composite score`` does with ``--points`` (moving IoU and recall pooled over
+the ``--movers`` sequences, false-positive points per scan over every sequence, inside the
+encoder's grid), else in BEV cells with the moving labels of each sequence's first window
+ignored (the synthetic default's ``unseen_motion_splits``).
+
+    .venv/bin/python scripts/temporal_gate.py CKPT data/real_composite \\
+        00,01,02,03,04,05,06,07 --points --movers 00,01,02,03 --tta mirror
+    .venv/bin/python scripts/temporal_gate.py CKPT data/synthetic 16,17,18,19 --tta mirror
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from scipy import ndimage
+
+from bevmtl.checkpoint import grid_from_config, load_model
+from bevmtl.data.bev import BEVEncoder
+from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
+from bevmtl.data.motion import relative_transform
+from bevmtl.data.semantickitti import SemanticKITTISequence, load_window
+from bevmtl.geometry import BEVGrid
+from bevmtl.models.multitask import TEST_TIME_AUGMENTATIONS
+
+
+def carry_forward(
+    prob_prev: npt.NDArray[np.float32],
+    pose_prev: npt.NDArray[np.float64],
+    pose_t: npt.NDArray[np.float64],
+    grid: BEVGrid,
+) -> npt.NDArray[np.float32]:
+    """``prob_prev`` ``(H, W)`` (a map in scan t-1's LiDAR frame) resampled on scan t's grid:
+    the value of the cell of frame t-1 holding each frame-t cell centre (nearest cell), 0 where
+    that lies outside the grid. Poses: ``(4, 4)`` LiDAR-to-world, metres."""
+    h, w = grid.shape
+    rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+    centres = np.zeros((h * w, 4))
+    centres[:, 0] = grid.x_range[0] + (rows.ravel() + 0.5) * grid.resolution
+    centres[:, 1] = grid.y_range[0] + (cols.ravel() + 0.5) * grid.resolution
+    centres[:, 3] = 1.0
+    in_prev = centres @ relative_transform(pose_t, pose_prev).T  # frame t -> frame t-1
+    r = np.floor((in_prev[:, 0] - grid.x_range[0]) / grid.resolution).astype(np.int64)
+    c = np.floor((in_prev[:, 1] - grid.y_range[0]) / grid.resolution).astype(np.int64)
+    ok = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+    out = np.zeros(h * w, dtype=np.float32)
+    out[ok] = prob_prev[r[ok], c[ok]]
+    return out.reshape(h, w)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("ckpt", type=Path)
+    p.add_argument("root", type=Path, help="dataset root holding sequences/NN")
+    p.add_argument("sequences", help="comma-separated sequence names")
+    p.add_argument("--points", action="store_true", help="score points, not BEV cells")
+    p.add_argument("--movers", default="", help="with --points: the sequences the IoU is over")
+    p.add_argument("--windows", default="0,7,15,21", help="k (cells); 0: no temporal gate")
+    p.add_argument("--thresholds", default="0.5,0.7,0.9", help="moving-probability thresholds")
+    p.add_argument("--tta", choices=TEST_TIME_AUGMENTATIONS, default="none")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    model, cfg = load_model(args.ckpt)
+    model.eval()
+    grid = grid_from_config(cfg, str(args.ckpt))
+    model.set_test_time_augmentation(args.tta, grid)
+    data = cfg.get("data", {})
+    encoder = BEVEncoder(grid=grid, channels=data.get("channels", ("max_height",)))
+    label_map = MotionLabelMap.default()
+    ks = [int(k) for k in args.windows.split(",")]
+    thresholds = [float(t) for t in args.thresholds.split(",")]
+    movers = set(args.movers.split(",")) if args.movers else None
+    # (threshold, k) -> [TP, FP over the --movers sequences, FN, FP over all, windows]
+    tally: dict[tuple[float, int], list[int]] = defaultdict(lambda: [0, 0, 0, 0, 0])
+    for name in args.sequences.split(","):
+        seq = SemanticKITTISequence(args.root / "sequences" / name)
+        previous: tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]] | None = None
+        for t in range(len(seq)):
+            window = load_window(seq, t, int(data.get("num_frames", 3)))
+            enc = encoder.encode_window(window, label_map)
+            with torch.no_grad():
+                logits = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]["logits"]
+            prob = torch.softmax(logits.float(), dim=1)[0, 1].numpy()
+            pose = np.asarray(window.poses[0], dtype=np.float64)
+            carried = None if previous is None or t < 2 else carry_forward(*previous, pose, grid)
+            previous = (prob, pose)
+            semantic = window.frames[0].semantic
+            assert semantic is not None and enc.motion is not None, f"{name}: no labels"
+            if args.points:
+                motion = label_map.motion(semantic)
+                ok_cells = enc.cells >= 0
+            else:
+                motion = enc.motion.reshape(-1).copy()
+                if t == 0:
+                    motion[motion == MOVING] = IGNORE
+            truth, labelled = motion == MOVING, motion != IGNORE
+            for k in ks:
+                gated = prob
+                if k > 0 and carried is not None:
+                    gated = np.minimum(prob, ndimage.maximum_filter(carried, size=k))
+                for thr in thresholds:
+                    moving = (gated > thr).reshape(-1)
+                    if args.points:
+                        pred = np.zeros(len(motion), dtype=bool)
+                        pred[ok_cells] = moving[enc.cells[ok_cells]]
+                    else:
+                        pred = moving
+                    row = tally[(thr, k)]
+                    fp = int(np.count_nonzero(pred & ~truth & labelled))
+                    row[3] += fp
+                    row[4] += 1
+                    if movers is None or name in movers:
+                        row[0] += int(np.count_nonzero(pred & truth & labelled))
+                        row[1] += fp
+                        row[2] += int(np.count_nonzero(~pred & truth & labelled))
+    unit = "points" if args.points else "cells"
+    print(f"| threshold | k (cells) | moving IoU | recall | FP {unit} per scan |")
+    print("|---|---|---|---|---|")
+    for (thr, k), (tp, fp, fn, fp_all, scans) in sorted(tally.items()):
+        print(
+            f"| {thr:g} | {k if k else 'none'} | {tp / max(tp + fp + fn, 1):.3f} |"
+            f" {tp / max(tp + fn, 1):.3f} | {fp_all / max(scans, 1):.1f} |"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,58 @@
+"""The analysis scripts' own geometry (``scripts/``): numbers against hand-computed cases."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import pytest
+
+from bevmtl.geometry import BEVGrid
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def temporal_gate() -> ModuleType:
+    spec = importlib.util.spec_from_file_location(
+        "temporal_gate", ROOT / "scripts" / "temporal_gate.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _pose(yaw: float = 0.0, x: float = 0.0, y: float = 0.0) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    pose = np.eye(4)
+    pose[:2, :2] = [[c, -s], [s, c]]
+    pose[:2, 3] = [x, y]
+    return pose
+
+
+def test_carry_forward_moves_a_static_cell_by_the_ego_motion(temporal_gate: ModuleType) -> None:
+    """The car drove 1 m forward: a static thing 6.05 m ahead at scan t-1 is 5.05 m ahead at t."""
+    grid = BEVGrid(x_range=(0.0, 12.8), y_range=(-6.4, 6.4), resolution=0.2)
+    prev = np.zeros(grid.shape, dtype=np.float32)
+    prev[30, 32] = 0.9  # x in [6.0, 6.2), y in [0, 0.2)
+    out = temporal_gate.carry_forward(prev, _pose(), _pose(x=1.0), grid)
+    assert np.argwhere(out > 0).tolist() == [[25, 32]] and out[25, 32] == pytest.approx(0.9)
+    # what the car has left behind falls off the grid: cells that map outside get 0
+    prev[:] = 1.0
+    out = temporal_gate.carry_forward(prev, _pose(), _pose(x=1.0), grid)
+    assert out[-5:].sum() == 0 and (out[:-5] == 1).all()
+
+
+def test_carry_forward_turns_with_the_sensor(temporal_gate: ModuleType) -> None:
+    """The sensor turned 90 degrees left in place: what was 2 m to its left (y = +2) at t-1 is
+    now 2 m ahead (x = +2)."""
+    grid = BEVGrid(x_range=(-3.2, 3.2), y_range=(-3.2, 3.2), resolution=0.2)
+    prev = np.zeros(grid.shape, dtype=np.float32)
+    prev[16, 26] = 1.0  # centre x = 0.1, y = 2.1
+    out = temporal_gate.carry_forward(prev, _pose(), _pose(yaw=math.pi / 2), grid)
+    # frame t (x, y) = frame t-1 (y, -x): the cell centre (2.1, -0.1) lands on (0.1, 2.1)
+    assert np.argwhere(out > 0).tolist() == [[26, 15]]
