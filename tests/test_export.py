@@ -688,3 +688,66 @@ def test_parity_gate_catches_a_corrupted_detection_output(
     ):
         export_model(model, data, tmp_path / "out", ExportTarget(precisions=("fp32",)), options)
     assert not (tmp_path / "out").exists()
+
+
+def test_the_tensorrt_int8_file_keeps_the_residual_normalisation_in_float(
+    tmp_path: Path,
+) -> None:
+    """A residual ``R = F_0 F_1 / (max + eps)`` of a channel in [0, 1] and one in [0, 0.1] (a
+    share channel): the small channel's products (< 0.01) lie within about one step of the
+    product's one int8 scale, so onnxruntime's full operator set (what the TensorRT file used to
+    quantize) loses them, while ``TENSORRT_OP_TYPES`` (convolutions, pooling, concatenations)
+    keeps the product and its normalisation in float and only the inputs' rounding is left."""
+    import onnxruntime as ort
+
+    from bevmtl.export.onnx import read_io
+    from bevmtl.export.quantize import TENSORRT_OP_TYPES, quantize_int8
+    from bevmtl.models.residual import ResidualLayer
+
+    class ResidualThenConv(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.residual = ResidualLayer("mul")
+            self.conv = torch.nn.Conv2d(2, 2, 1, bias=False)
+            with torch.no_grad():
+                self.conv.weight.copy_(torch.eye(2)[:, :, None, None])
+
+        def forward(self, t0: torch.Tensor, t1: torch.Tensor) -> torch.Tensor:
+            res = self.residual(torch.stack([t0, t1], dim=1))  # (1, 1, 2, H, W), each in [0, 1]
+            return self.conv(res[:, 0])
+
+    gen = np.random.default_rng(0)
+
+    def window() -> np.ndarray:
+        w = gen.uniform(0.0, 1.0, (2, 2, 16, 16)).astype(np.float32)
+        w[:, 1] *= 0.1
+        return w
+
+    src = tmp_path / "fp32.onnx"
+    names = {"input_names": ["bev_t0", "bev_t1"], "output_names": ["motion_logits"]}
+    example = tuple(torch.from_numpy(window()[k][None]) for k in range(2))
+    torch.onnx.export(
+        ResidualThenConv().eval(), example, str(src), dynamo=False, opset_version=17, **names
+    )
+    io = read_io(src)
+    tests = [window() for _ in range(4)]
+
+    def outputs(path: Path) -> np.ndarray:
+        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        return np.stack(
+            [sess.run(None, {"bev_t0": w[0][None], "bev_t1": w[1][None]})[0] for w in tests]
+        )
+
+    want = outputs(src)
+    assert want[:, 0, 1].max() == pytest.approx(1.0, abs=0.02)  # the small channel, normalised
+    errors = {}
+    for label, op_types in (("all", None), ("tensorrt", TENSORRT_OP_TYPES)):
+        dst = tmp_path / f"{label}.onnx"
+        report = quantize_int8(
+            src, dst, [window() for _ in range(8)], io, keep_float=(), op_types=op_types
+        )
+        assert report.quantized == 1
+        errors[label] = float(np.abs(outputs(dst)[:, 0, 1] - want[:, 0, 1]).mean())
+    # mean absolute error of the small channel's normalised residual (in [0, 1])
+    assert errors["all"] > 0.1
+    assert errors["tensorrt"] < 0.03

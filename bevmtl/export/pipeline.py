@@ -50,7 +50,12 @@ from bevmtl.export.evaluate import (
 from bevmtl.export.graph import DeployableGraph, GraphIO
 from bevmtl.export.manifest import MANIFEST_NAME, build_manifest, sha256_file, write_manifest
 from bevmtl.export.onnx import ExportError, convert_fp16, export_onnx
-from bevmtl.export.quantize import CalibrationError, calibration_windows, quantize_int8
+from bevmtl.export.quantize import (
+    TENSORRT_OP_TYPES,
+    CalibrationError,
+    calibration_windows,
+    quantize_int8,
+)
 from bevmtl.export.runtime import Backend, OrtBackend, TorchBackend
 from bevmtl.export.target import ExportTarget, build_script
 from bevmtl.fileio import atomic_dir, atomic_path, atomic_write_text
@@ -73,7 +78,10 @@ class ExportOptions:
             (``None``: report only).
         calibration_split / calibration_windows: INT8 calibration windows (the training split
             by default), evenly spaced over the split.
-        calibrate_method: ``minmax``, ``entropy`` or ``percentile``.
+        calibrate_method: ``minmax``, ``entropy`` or ``percentile`` for both INT8 files;
+            ``None`` (default): each file's own, ``percentile`` for the TensorRT file (``int8``,
+            which quantizes ``TENSORRT_OP_TYPES`` only) and ``minmax`` for ``int8_cpu`` (see
+            ``bevmtl.export.quantize``).
         keep_float: convolutions left in float in INT8 (``first``, ``output``).
         per_channel: per-output-channel INT8 weight scales.
         evaluate: score every variant on ``eval_split`` (``eval_windows`` of them; ``None``:
@@ -89,7 +97,7 @@ class ExportOptions:
     parity_atol: float | None = 1e-4
     calibration_split: str | None = None
     calibration_windows: int = 64
-    calibrate_method: str = "minmax"
+    calibrate_method: str | None = None
     keep_float: Sequence[str] = ("first", "output")
     per_channel: bool = True
     evaluate: bool = True
@@ -432,8 +440,9 @@ def _onnx_variants(
             io,
             keep_float=opts.keep_float,
             per_channel=opts.per_channel,
-            method=opts.calibrate_method,
+            method=opts.calibrate_method or ("percentile" if kind == "int8" else "minmax"),
             symmetric_activations=kind == "int8",
+            op_types=TENSORRT_OP_TYPES if kind == "int8" else None,
             source=f"split {opts.calibration_split or datamodule.train_split!r} of "
             f"{datamodule.root}",
         )

@@ -11,6 +11,15 @@ raw BEV channels and residuals (no convolution before them), ``"output"`` those 
 reaches a graph output without another convolution (the classifier). Their share of the compute
 is small and they carry the most quantization error (sparse [0, 1] inputs, logits whose sign is
 the decision).
+
+``op_types`` chooses which operators get quantizers at all. The TensorRT file quantizes only
+``TENSORRT_OP_TYPES`` (convolutions, pooling and the concatenations between them) and calibrates
+by percentile by default: with onnxruntime's full set and min-max ranges, the residual layer's
+normalisation (``R / (max R + eps)``, an Add and a Div) got one per-tensor int8 scale for
+channels whose peaks differ by orders of magnitude, and the five-channel main-job model lost
+46 points of BEV moving IoU (0.689 -> 0.229 on half the synthetic validation windows); with
+these op types and percentile ranges it keeps 0.690. The CPU file keeps onnxruntime's full set
+and min-max ranges (0.689), which its uint8 kernels run fastest.
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ from bevmtl.fileio import atomic_path
 __all__ = [
     "CALIBRATION_METHODS",
     "KEEP_FLOAT",
+    "TENSORRT_OP_TYPES",
     "CalibrationError",
     "QuantReport",
     "float_kept_nodes",
@@ -41,6 +51,9 @@ __all__ = [
 KEEP_FLOAT: tuple[str, ...] = ("first", "output")
 CALIBRATION_METHODS: tuple[str, ...] = ("minmax", "entropy", "percentile")
 _CONV_OPS = ("Conv", "ConvTranspose")
+#: Operators the symmetric (TensorRT) INT8 file quantizes; the others run in float between a
+#: DequantizeLinear and the next QuantizeLinear.
+TENSORRT_OP_TYPES: tuple[str, ...] = (*_CONV_OPS, "MaxPool", "Concat")
 
 
 class CalibrationError(BEVMTLError):
@@ -64,6 +77,7 @@ class QuantReport:
     kept_float: tuple[str, ...]
     quantized: int
     activations: str = "int8 symmetric"
+    op_types: tuple[str, ...] | None = None
 
     def to_dict(self) -> dict[str, object]:
         return {
@@ -73,6 +87,7 @@ class QuantReport:
             "quantized_convolutions": self.quantized,
             "activations": self.activations,
             "weights": "int8 symmetric",
+            "op_types": "onnxruntime default" if self.op_types is None else list(self.op_types),
         }
 
 
@@ -168,6 +183,7 @@ def quantize_int8(
     per_channel: bool = True,
     method: str = "minmax",
     symmetric_activations: bool = True,
+    op_types: Sequence[str] | None = None,
     source: str = "calibration set",
 ) -> QuantReport:
     """Write the INT8 QDQ version of the FP32 ONNX ``src`` to ``dst``, atomically.
@@ -186,6 +202,8 @@ def quantize_int8(
             CPU kernels run faster: every ReLU folds into its quantizer (a symmetric scale keeps
             the ReLU between a DequantizeLinear and a QuantizeLinear). Weights stay symmetric
             int8 either way.
+        op_types: the operator types to quantize (e.g. ``TENSORRT_OP_TYPES``); ``None``:
+            every type onnxruntime's quantizer knows.
         source: what ``calibration`` is, for error messages (e.g. the split and data root).
 
     Raises:
@@ -232,6 +250,7 @@ def quantize_int8(
                 weight_type=QuantType.QInt8,
                 per_channel=per_channel,
                 nodes_to_exclude=excluded,
+                op_types_to_quantize=None if op_types is None else list(op_types),
                 calibrate_method=methods[method],
                 extra_options={
                     "ActivationSymmetric": symmetric_activations,
@@ -245,7 +264,9 @@ def quantize_int8(
             onnx.save_model(model, str(tmp))
             check_onnx(tmp, name=final)
     acts = "int8 symmetric" if symmetric_activations else "uint8 asymmetric"
-    return QuantReport(reader.count, method, tuple(excluded), len(convs) - len(excluded), acts)
+    kinds = None if op_types is None else tuple(op_types)
+    quantized = len(convs) - len(excluded)
+    return QuantReport(reader.count, method, tuple(excluded), quantized, acts, kinds)
 
 
 def calibration_windows(dataset: Any, limit: int, stride: int | None = None) -> Iterator[Any]:

@@ -10,7 +10,9 @@ parity_windows: 8
 parity_atol: 1.0e-4       # max abs logit difference onnxruntime vs PyTorch; null: report only
 calibration_split: null   # null: data.train_split
 calibration_windows: 64
-calibrate_method: minmax  # minmax, entropy, percentile
+calibrate_method: null    # minmax, entropy, percentile; null: percentile for the TensorRT int8
+                          # file (which quantizes convolutions, pooling, concatenations only),
+                          # minmax for int8_cpu
 keep_float: [first, output]
 per_channel: true
 evaluate: true
