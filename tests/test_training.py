@@ -232,6 +232,11 @@ def test_unseen_motion_is_ignored_in_the_chosen_splits_only(
                 assert torch.equal(b[key][~moving], a[key][~moving])
             else:
                 assert torch.equal(a[key], b[key])
+    # dataset(split) (pictures, an export's evaluation) labels a split as its stage does
+    for split in ("train", "val"):
+        for key in ("motion", "point_motion"):
+            assert torch.equal(unseen.dataset(split)[0][key], unseen.datasets[split][0][key])
+    assert (unseen.dataset("train")[0]["motion"] == 255).any()
     with pytest.raises(ValueError, match=r"data\.unseen_motion_splits"):
         BEVDataModule(str(tiny_root), unseen_motion_splits=["training"])
 

@@ -774,10 +774,23 @@ class BEVDataModule(pl.LightningDataModule):
             )
 
     def dataset(self, split: str) -> WindowDataset:
-        """Every window of ``split`` (no frame filter, no augmentation), e.g. for pictures."""
+        """Every window of ``split`` (no frame filter, no augmentation), e.g. for pictures or
+        an export's evaluation. Its labels are those of the stage that reads ``split``
+        (``unseen_motion_splits``), so a figure on it matches ``bevmtl-eval``'s."""
         if split not in self.splits:
             raise ValueError(f"split {split!r} is not one of data.splits {sorted(self.splits)}")
-        return self._dataset(self._index(split))
+        stages = [
+            stage
+            for stage, name in (
+                ("val", self.val_split),
+                ("test", self.test_split),
+                ("train", self.train_split),
+            )
+            if name == split
+        ]
+        ignoring = [s for s in stages if s in self.unseen_motion_splits]
+        stage = (ignoring or stages or [None])[0]
+        return self._dataset(self._index(split), stage=stage)
 
     def _dataset(
         self,
