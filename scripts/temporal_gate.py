@@ -16,6 +16,8 @@ ignored (the synthetic default's ``unseen_motion_splits``).
     .venv/bin/python scripts/temporal_gate.py CKPT data/real_composite \\
         00,01,02,03,04,05,06,07 --points --movers 00,01,02,03 --tta mirror
     .venv/bin/python scripts/temporal_gate.py CKPT data/synthetic 16,17,18,19 --tta mirror
+
+Needs scipy (the maximum filter).
 """
 
 from __future__ import annotations

@@ -47,6 +47,13 @@ def exported(
 
 
 def _val_windows(datamodule: Any) -> list[dict[str, Any]]:
+    """Every validation window, labelled as the export labels them: its data config is the
+    synthetic default's, whose evaluation ignores the movers of windows without a past."""
+    from bevmtl.cli.common import compose_config
+
+    datamodule.unseen_motion_splits = tuple(
+        compose_config("export", ["ckpt_path=x"]).data.unseen_motion_splits
+    )
     ds = datamodule.dataset("val")
     return [ds[i] for i in range(len(ds))]
 
@@ -112,8 +119,20 @@ def test_int8_qdq_is_symmetric_and_close_to_fp32(exported: Any) -> None:
     ]
     assert any(init[n.input[1]].size > 1 for n in weights)  # per-channel weight scales
     assert all(init[n.input[0]].dtype == np.int8 for n in weights)
-    kept = exported.manifest["variants"]["int8"]["quantization"]["kept_float"]
+    # the TensorRT file: percentile ranges, quantizers only at convolutions, pooling and
+    # concatenations (nothing after a Div or Add, the residual normalisation); the CPU file:
+    # min-max ranges and onnxruntime's full set
+    reports = {k: exported.manifest["variants"][k]["quantization"] for k in ("int8", "int8_cpu")}
+    assert reports["int8"]["method"] == "percentile" and reports["int8_cpu"]["method"] == "minmax"
+    assert reports["int8"]["op_types"] == ["Conv", "ConvTranspose", "MaxPool", "Concat"]
+    assert reports["int8_cpu"]["op_types"] == "onnxruntime default"
     producers = {o: n for n in model.graph.node for o in n.output}
+    assert not [
+        n.name
+        for n in quant
+        if producers.get(n.input[0]) is not None and producers[n.input[0]].op_type in ("Div", "Add")
+    ]
+    kept = reports["int8"]["kept_float"]
     convs = {n.name: n for n in model.graph.node if n.op_type == "Conv"}
     assert kept and set(kept) <= set(convs)
     for name in kept:  # kept-float convolutions read float weights

@@ -97,8 +97,11 @@ def test_an_option_that_acts_in_forward_runs_the_network_again(
     ("override", "message"),
     [
         ("+sweep.detection.score_threshold=[0.5]", r"sweep\.detection: the model has no task"),
-        ("+sweep.motion.thresh=[0.5]", r"sweep\.motion: MotionSegTask has no decode option"),
-        ("+sweep.motion.threshold=[0.5,1.5]", r"sweep\.motion: .*must lie in \(0, 1\)"),
+        (
+            "+sweep.motion.thresh=[0.5]",
+            r"sweep\.motion\.thresh: MotionSegTask has no decode option",
+        ),
+        ("+sweep.motion.threshold=[0.5,1.5]", r"sweep\.motion\.threshold: .*must lie in \(0, 1\)"),
         ("+sweep.motion.threshold=0.5", r"sweep\.motion\.threshold: expected a non-empty list"),
         ("+sweep.motion.threshold=[]", r"sweep\.motion\.threshold: expected a non-empty list"),
         ("+sweep.motion=0.5", r"sweep: expected task -> \{option: \[values\]\}"),

@@ -478,18 +478,25 @@ def test_cli_runs_scores_a_sweep_and_the_report_adds_it(
         main(["runs", str(root), str(tmp_path)])
     assert "neither a training run" in capsys.readouterr().err
 
-    # another operating point: a higher threshold marks a subset of the points moving
-    assert main(["runs", str(root), str(sweep / "0"), "--decode", "motion.threshold=0.9"]) == 0
-    strict = json.loads((sweep / "0" / "real_composite.json").read_text())
-    assert strict["decode"] == {"motion": {"threshold": "0.9"}}
-    at_09 = real_metrics(root, score_predictions(root, preds, grid))
-    assert strict["real/fp_per_scan"] == pytest.approx(at_09["real/fp_per_scan"])
-    assert strict["real/fp_per_scan"] <= expected["real/fp_per_scan"]
-    assert strict["real/recall"] <= expected["real/recall"] or math.isnan(expected["real/recall"])
+    # another operating point: a threshold of 0.01 marks strictly more points moving
+    assert main(["runs", str(root), str(sweep / "0"), "--decode", "motion.threshold=0.01"]) == 0
+    loose = json.loads((sweep / "0" / "real_composite.json").read_text())
+    assert loose["decode"] == {"motion": {"threshold": "0.01"}}
+    rescored = real_metrics(root, score_predictions(root, preds, grid))  # the files it wrote
+    assert loose["real/fp_per_scan"] == pytest.approx(rescored["real/fp_per_scan"])
+    assert loose["real/fp_per_scan"] > expected["real/fp_per_scan"]
+    assert loose["real/recall"] >= expected["real/recall"] or math.isnan(expected["real/recall"])
     capsys.readouterr()
-    assert main(["runs", str(root), str(sweep / "0"), "--decode", "motion.thresh=0.9"]) == 0
-    assert "skipped: decode: MotionSegTask has no decode option 'thresh'" in capsys.readouterr().out
+    # values reach the task as they are (no Hydra parsing): a bad one skips the run, one line
+    for item, why in (
+        ("motion.thresh=0.9", "decode: MotionSegTask has no decode option 'thresh'"),
+        ("motion.threshold=0.8,0.9", "threshold='0.8,0.9': not a float"),
+    ):
+        assert main(["runs", str(root), str(sweep / "0"), "--decode", item]) == 0
+        assert why in capsys.readouterr().out
     with pytest.raises(SystemExit) as bad:
         main(["runs", str(root), str(sweep / "0"), "--decode", "motion.threshold"])
     assert bad.value.code == 2
-    assert "--decode takes TASK.OPTION=VALUE" in capsys.readouterr().err
+    err = capsys.readouterr()
+    assert "| run |" not in err.out  # refused before the table starts
+    assert "--decode takes TASK.OPTION=VALUE" in err.err

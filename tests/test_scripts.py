@@ -17,6 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def temporal_gate() -> ModuleType:
+    pytest.importorskip("scipy")  # the script's maximum filter; not a bevmtl dependency
     spec = importlib.util.spec_from_file_location(
         "temporal_gate", ROOT / "scripts" / "temporal_gate.py"
     )
@@ -35,7 +36,7 @@ def _pose(yaw: float = 0.0, x: float = 0.0, y: float = 0.0) -> np.ndarray:
 
 
 def test_carry_forward_moves_a_static_cell_by_the_ego_motion(temporal_gate: ModuleType) -> None:
-    """The car drove 1 m forward: a static thing 6.05 m ahead at scan t-1 is 5.05 m ahead at t."""
+    """The car drove 1 m forward: a static thing 6.1 m ahead at scan t-1 is 5.1 m ahead at t."""
     grid = BEVGrid(x_range=(0.0, 12.8), y_range=(-6.4, 6.4), resolution=0.2)
     prev = np.zeros(grid.shape, dtype=np.float32)
     prev[30, 32] = 0.9  # x in [6.0, 6.2), y in [0, 0.2)

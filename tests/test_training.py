@@ -232,11 +232,15 @@ def test_unseen_motion_is_ignored_in_the_chosen_splits_only(
                 assert torch.equal(b[key][~moving], a[key][~moving])
             else:
                 assert torch.equal(a[key], b[key])
-    # dataset(split) (pictures, an export's evaluation) labels a split as its stage does
+    # dataset(split) (pictures, an export's evaluation) labels any split as bevmtl-eval does:
+    # as the test stage, whichever stage trains or validates on it
+    for key in ("motion", "point_motion"):
+        assert torch.equal(unseen.dataset("train")[0][key], plain.datasets["train"][0][key])
+    unseen.unseen_motion_splits = ("test",)
     for split in ("train", "val"):
-        for key in ("motion", "point_motion"):
-            assert torch.equal(unseen.dataset(split)[0][key], unseen.datasets[split][0][key])
-    assert (unseen.dataset("train")[0]["motion"] == 255).any()
+        a, b = plain.dataset(split)[0], unseen.dataset(split)[0]
+        moving = a["motion"] == 1
+        assert (b["motion"][moving] == 255).all() and not (b["motion"] == 1).any()
     with pytest.raises(ValueError, match=r"data\.unseen_motion_splits"):
         BEVDataModule(str(tiny_root), unseen_motion_splits=["training"])
 

@@ -14,7 +14,7 @@ import os
 import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NoReturn
 
 from bevmtl.errors import BEVMTLError
 
@@ -106,7 +106,7 @@ def compose_config(name: str, overrides: Sequence[str]) -> DictConfig:
 
 
 def parse_decode_options(
-    items: Sequence[str], error: Callable[[str], object]
+    items: Sequence[str], error: Callable[[str], NoReturn]
 ) -> dict[str, dict[str, str]]:
     """``--decode TASK.OPTION=VALUE`` arguments as task -> option -> value (strings; the task's
     ``set_decode_options`` casts them). ``error`` (an argparse parser's) gets one line for an

@@ -179,12 +179,17 @@ def evaluate_on_composite(
     root: str | os.PathLike[str],
     out: str | os.PathLike[str],
     overrides: Sequence[str] = (),
+    decode: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> dict[str, CompositeScore]:
     """Predict every sequence of the composite at ``root`` with ``ckpt`` (``bevmtl-eval``:
     metrics and ``.label`` files under ``out/predictions``) and score the predictions, false
     positives counted inside the checkpoint's own BEV grid; per sequence, as ``score_predictions``.
-    ``overrides``: more ``bevmtl-eval`` overrides (``tta=mirror``, ``+decode.<task>.<option>=``).
+    ``overrides``: more ``bevmtl-eval`` overrides (``tta=mirror``, ``+decode.<task>.<option>=``);
+    ``decode``: task -> decode option -> value, set on the config as it is (no Hydra parsing of
+    the values), then cast by each task's ``set_decode_options``.
     """
+    from omegaconf import open_dict
+
     from bevmtl.cli.eval import evaluate
 
     cfg = compose_config(
@@ -198,6 +203,9 @@ def evaluate_on_composite(
             *overrides,
         ],
     )
+    if decode:
+        with open_dict(cfg):
+            cfg.decode = {str(t): {str(k): v for k, v in o.items()} for t, o in decode.items()}
     holder: dict[str, Any] = {}
     evaluate(cfg, keep=holder)  # its data module carries the checkpoint's grid
     grid = holder["datamodule"].grid
@@ -275,11 +283,6 @@ def score_runs(
     load, a decode option it lacks) why."""
     read_composite_info(root)  # a missing or unbuilt composite fails before any model is loaded
     decode = {str(t): dict(o) for t, o in (decode or {}).items()}
-    overrides = [f"tta={tta}"] + [
-        f"+decode.{task}.{option}={value}"
-        for task, options in decode.items()
-        for option, value in options.items()
-    ]
     done: list[tuple[Path, dict[str, float] | str]] = []
     for run in _run_folders(runs):
         ckpt = _best_checkpoint(run)
@@ -287,7 +290,9 @@ def score_runs(
             done.append((run, "no best checkpoint"))
             continue
         try:
-            scores = evaluate_on_composite(ckpt, root, run / "real_composite", overrides)
+            scores = evaluate_on_composite(
+                ckpt, root, run / "real_composite", [f"tta={tta}"], decode
+            )
         except BEVMTLError as err:  # one bad run does not stop the sweep's others
             done.append((run, " ".join(str(err).split())))
             continue
@@ -336,9 +341,9 @@ def main(argv: list[str] | None = None) -> int:
             )
         print(f"wrote {len(info['sequences'])} sequences and composite.json to {args.root}")
     elif args.command == "runs":
+        decode = parse_decode_options(args.decode, parser.error)  # before the table starts
         print("| run | moving IoU | moving recall | FP/scan in grid | FP/scan, no persons |")
         print("|---|---|---|---|---|")
-        decode = parse_decode_options(args.decode, parser.error)
         for run, m in score_runs(args.root, args.runs, args.tta, decode):
             if isinstance(m, str):
                 print(f"| {run} | skipped: {m} | | | |", flush=True)

@@ -20,7 +20,8 @@ An operating-point sweep scores other values of a decode option in the same pass
 
 Each value's metrics (``Task.update`` and ``Task.summarize`` with that value, every other option
 as it is) go to ``sweep.md`` and ``sweep.json``. The network runs once per batch for options that
-act in ``decode``, and once per value for those a task lists in ``forward_decode_options``.
+act in ``decode``, and once more per other value of those a task lists in
+``forward_decode_options``.
 """
 
 from __future__ import annotations
@@ -205,17 +206,19 @@ class SweepPlan:
                         task.set_decode_options({option: value})
                         cast.append(task.decode_options()[option])
                 except ValueError as err:
-                    raise ConfigError(f"{where}.{name}: {err}") from None
+                    raise ConfigError(f"{where}.{name}.{option}: {err}") from None
                 finally:  # the evaluation itself decodes with the task's own value
                     if option in before:
                         task.set_decode_options({option: before[option]})
                 entries.append((str(name), str(option), cast))
         return cls(entries, model)
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def update(self, model: Any, batch: Mapping[str, Any], outputs: Mapping[str, Any]) -> None:
-        """Add one batch: every value of every entry, set on its task for ``Task.update`` and
-        then put back; the network runs again only for a task's ``forward_decode_options``."""
+        """Add one batch (``outputs``: the model's, in eval mode, at the tasks' own options):
+        every value of every entry, set on its task for ``Task.update`` and then put back. The
+        network runs again only for a value of one of a task's ``forward_decode_options`` that
+        differs from the task's own."""
         tasks = dict(model.named_tasks())
         for name, option, values in self.entries:
             task = tasks[name]
@@ -227,9 +230,13 @@ class SweepPlan:
                 for i, value in enumerate(values):
                     task.set_decode_options({option: value})
                     out = outputs[name]
-                    if option in task.forward_decode_options():
+                    if option in task.forward_decode_options() and value != before:
                         out = model(batch)[name]
-                    task.update(self.metrics[(name, option, i)], out, targets)
+                    metrics = self.metrics[(name, option, i)]
+                    first = next(iter(out.values()), None)
+                    if first is not None:
+                        metrics.to(first.device)  # where the outputs are (Task.metrics does too)
+                    task.update(metrics, out, targets)
             finally:
                 task.set_decode_options({option: before})
 

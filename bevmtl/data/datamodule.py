@@ -775,22 +775,11 @@ class BEVDataModule(pl.LightningDataModule):
 
     def dataset(self, split: str) -> WindowDataset:
         """Every window of ``split`` (no frame filter, no augmentation), e.g. for pictures or
-        an export's evaluation. Its labels are those of the stage that reads ``split``
-        (``unseen_motion_splits``), so a figure on it matches ``bevmtl-eval``'s."""
+        an export's evaluation. Labelled as ``bevmtl-eval`` labels the split it scores, which it
+        reads as the test stage (``"test" in unseen_motion_splits``), so figures on it match."""
         if split not in self.splits:
             raise ValueError(f"split {split!r} is not one of data.splits {sorted(self.splits)}")
-        stages = [
-            stage
-            for stage, name in (
-                ("val", self.val_split),
-                ("test", self.test_split),
-                ("train", self.train_split),
-            )
-            if name == split
-        ]
-        ignoring = [s for s in stages if s in self.unseen_motion_splits]
-        stage = (ignoring or stages or [None])[0]
-        return self._dataset(self._index(split), stage=stage)
+        return self._dataset(self._index(split), stage="test")
 
     def _dataset(
         self,

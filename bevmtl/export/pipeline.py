@@ -51,6 +51,7 @@ from bevmtl.export.graph import DeployableGraph, GraphIO
 from bevmtl.export.manifest import MANIFEST_NAME, build_manifest, sha256_file, write_manifest
 from bevmtl.export.onnx import ExportError, convert_fp16, export_onnx
 from bevmtl.export.quantize import (
+    CALIBRATION_METHODS,
     TENSORRT_OP_TYPES,
     CalibrationError,
     calibration_windows,
@@ -106,6 +107,13 @@ class ExportOptions:
     latency_repeat: int = 20
     threads: int = 2
     build_engines: bool = True
+
+    def __post_init__(self) -> None:
+        if self.calibrate_method is not None and self.calibrate_method not in CALIBRATION_METHODS:
+            raise ExportError(
+                f"options.calibrate_method={self.calibrate_method!r}: choose from "
+                f"{list(CALIBRATION_METHODS)} or null (each INT8 file's own)"
+            )
 
     def to_dict(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
