@@ -10,7 +10,9 @@
 #   the 36 training sequences (864 steps): 4x the cells of the 0.2 m grid cost 2.4x the time per
 #   step on a CPU (the 8-channel full-resolution layers). 4 epochs of 36 streets scored a little
 #   higher on the synthetic validation than 8 epochs of 16 (the default before 2026-12-17); on
-#   real scans the difference was within what the training seed alone moves;
+#   real scans the difference was within what the training seed alone moves. 8 epochs of the
+#   36 (seed 0, 2026-12-23) scored 0.716 on the synthetic validation (0.688) but 0.320 real
+#   moving IoU with 533 false positives per scan (0.431, 303): it fits the synthetic world;
 # - no frame filter (min_moving_points=0): in the synthetic quiet stretches all traffic stops
 #   at once, and filtering those windows out hides every car standing in a driving lane from
 #   training, after which the network calls such cars moving;
