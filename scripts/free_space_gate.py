@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -146,22 +147,47 @@ def print_instances(rows: list[tuple[int, bool, float, float]]) -> None:
         print(f"| {sem} | {len(mine)} | {len(lacking)} | {median} | {len(receding)} |")
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def analysis_arguments(description: str) -> argparse.ArgumentParser:
+    """The arguments of every analysis script here: a checkpoint, a dataset root and its
+    sequences, points or cells, the sequences the IoU is over, test-time augmentation."""
+    p = argparse.ArgumentParser(description=description)
     p.add_argument("ckpt", type=Path)
     p.add_argument("root", type=Path, help="dataset root holding sequences/NN")
     p.add_argument("sequences", help="comma-separated sequence names")
     p.add_argument("--points", action="store_true", help="score points, not BEV cells")
     p.add_argument("--movers", default="", help="with --points: the sequences the IoU is over")
+    p.add_argument(
+        "--tta", choices=TEST_TIME_AUGMENTATIONS, default="none", help="test-time augmentation"
+    )
+    return p
+
+
+def load_for_analysis(ckpt: Path, tta: str) -> tuple[Any, dict[str, Any], BEVGrid, BEVEncoder]:
+    """``(model in eval mode with tta set, stored config, grid, encoder)`` of a checkpoint: the
+    grid, channels and label rule it was trained with, as ``bevmtl-eval`` uses them; one torch
+    thread (the windows come one at a time)."""
+    torch.set_num_threads(1)
+    model, cfg = load_model(ckpt)
+    model.eval()
+    grid = grid_from_config(cfg, str(ckpt))
+    model.set_test_time_augmentation(tta, grid)
+    data = cfg.get("data", {})
+    encoder = BEVEncoder(
+        grid=grid,
+        channels=data.get("channels", ("max_height",)),
+        label_rule=data.get("label_rule", "any"),
+    )
+    return model, cfg, grid, encoder
+
+
+def main() -> None:
+    p = analysis_arguments(__doc__.split("\n\n")[0])
     p.add_argument("--windows", default="0,15", help="evidence windows k (cells; 0: component)")
     p.add_argument("--taus", default="0.01,0.02,0.03,0.05", help="evidence thresholds")
     p.add_argument(
         "--thresholds", default="0.5", help="decode thresholds (moving probability; 0.5: argmax)"
     )
     p.add_argument("--instances", action="store_true", help="moving objects without evidence")
-    p.add_argument(
-        "--tta", choices=TEST_TIME_AUGMENTATIONS, default="none", help="test-time augmentation"
-    )
     args = p.parse_args()
     if args.instances:
         grid = grid_from_config(load_model(args.ckpt)[1], str(args.ckpt))
@@ -172,13 +198,8 @@ def main() -> None:
                 rows += instance_rows(load_window(seq, t, 3), grid)
         print_instances(rows)
         return
-    torch.set_num_threads(1)
-    model, cfg = load_model(args.ckpt)
-    model.eval()
-    grid = grid_from_config(cfg, str(args.ckpt))
-    model.set_test_time_augmentation(args.tta, grid)
+    model, cfg, grid, encoder = load_for_analysis(args.ckpt, args.tta)
     data = cfg.get("data", {})
-    encoder = BEVEncoder(grid=grid, channels=data.get("channels", ("max_height",)))
     label_map = MotionLabelMap.default()
     windows = [int(k) for k in args.windows.split(",") if k] or [0]
     taus = [0.0] + [float(t) for t in args.taus.split(",") if t]

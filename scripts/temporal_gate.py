@@ -22,22 +22,18 @@ Needs scipy (the maximum filter).
 
 from __future__ import annotations
 
-import argparse
 from collections import defaultdict
-from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 import torch
+from free_space_gate import analysis_arguments, load_for_analysis  # scripts/, beside this one
 from scipy import ndimage
 
-from bevmtl.checkpoint import grid_from_config, load_model
-from bevmtl.data.bev import BEVEncoder
 from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
 from bevmtl.data.motion import relative_transform
 from bevmtl.data.semantickitti import SemanticKITTISequence, load_window
 from bevmtl.geometry import BEVGrid
-from bevmtl.models.multitask import TEST_TIME_AUGMENTATIONS
 
 
 def carry_forward(
@@ -65,23 +61,12 @@ def carry_forward(
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("ckpt", type=Path)
-    p.add_argument("root", type=Path, help="dataset root holding sequences/NN")
-    p.add_argument("sequences", help="comma-separated sequence names")
-    p.add_argument("--points", action="store_true", help="score points, not BEV cells")
-    p.add_argument("--movers", default="", help="with --points: the sequences the IoU is over")
+    p = analysis_arguments(__doc__.split("\n\n")[0])
     p.add_argument("--windows", default="0,7,15,21", help="k (cells); 0: no temporal gate")
     p.add_argument("--thresholds", default="0.5,0.7,0.9", help="moving-probability thresholds")
-    p.add_argument("--tta", choices=TEST_TIME_AUGMENTATIONS, default="none")
     args = p.parse_args()
-    torch.set_num_threads(1)
-    model, cfg = load_model(args.ckpt)
-    model.eval()
-    grid = grid_from_config(cfg, str(args.ckpt))
-    model.set_test_time_augmentation(args.tta, grid)
+    model, cfg, grid, encoder = load_for_analysis(args.ckpt, args.tta)
     data = cfg.get("data", {})
-    encoder = BEVEncoder(grid=grid, channels=data.get("channels", ("max_height",)))
     label_map = MotionLabelMap.default()
     ks = [int(k) for k in args.windows.split(",")]
     thresholds = [float(t) for t in args.thresholds.split(",")]

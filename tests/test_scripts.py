@@ -18,12 +18,13 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module")
 def temporal_gate() -> ModuleType:
     pytest.importorskip("scipy")  # the script's maximum filter; not a bevmtl dependency
-    spec = importlib.util.spec_from_file_location(
-        "temporal_gate", ROOT / "scripts" / "temporal_gate.py"
-    )
+    path = ROOT / "scripts" / "temporal_gate.py"
+    spec = importlib.util.spec_from_file_location("temporal_gate", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.syspath_prepend(str(path.parent))  # it imports free_space_gate beside it
+        spec.loader.exec_module(module)
     return module
 
 
