@@ -63,6 +63,7 @@ __all__ = [
     "load_with_data",
     "plugin_targets",
     "read_checkpoint",
+    "task_options",
 ]
 
 #: The entry-point group in which an installed plugin declares the ``_target_`` names it trusts.
@@ -393,22 +394,33 @@ def require_model_type(model: Any, cls: type, where: str) -> None:
         )
 
 
+def task_options(options: Any, where: str, value: str = "value") -> dict[str, Any]:
+    """A config node of task -> option -> ``value`` (``decode``, ``sweep``) as plain dicts;
+    ``{}`` for ``None`` or empty. ``ConfigError`` naming ``where`` for another shape."""
+    from omegaconf import DictConfig, ListConfig, OmegaConf
+
+    from bevmtl.errors import ConfigError
+
+    if isinstance(options, DictConfig | ListConfig):
+        options = OmegaConf.to_container(options, resolve=True)
+    if not options:
+        return {}
+    if not isinstance(options, Mapping) or any(
+        not isinstance(v, Mapping) for v in options.values()
+    ):
+        raise ConfigError(f"{where}: expected task -> {{option: {value}}}, got {options!r}")
+    return {str(task): dict(opts) for task, opts in options.items()}
+
+
 def apply_decode_options(model: MultiTaskModel, options: Any, where: str) -> None:
     """Set the decode options ``options`` (task -> option -> value, e.g. a config's ``decode``
     node; ``None`` or empty: nothing) on ``model``'s tasks; ``ConfigError`` naming ``where``
     and the option for an unknown task or option or a bad value."""
-    from omegaconf import DictConfig, OmegaConf
-
     from bevmtl.errors import ConfigError
 
-    if isinstance(options, DictConfig):
-        options = OmegaConf.to_container(options, resolve=True)
+    options = task_options(options, where)
     if not options:
         return
-    if not isinstance(options, Mapping) or any(
-        not isinstance(v, Mapping) for v in options.values()
-    ):
-        raise ConfigError(f"{where}: expected task -> {{option: value}}, got {options!r}")
     try:
         model.set_decode_options(options)
     except ValueError as err:

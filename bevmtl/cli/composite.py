@@ -190,6 +190,7 @@ def evaluate_on_composite(
     """
     from omegaconf import open_dict
 
+    from bevmtl.checkpoint import task_options
     from bevmtl.cli.eval import evaluate
 
     cfg = compose_config(
@@ -205,7 +206,7 @@ def evaluate_on_composite(
     )
     if decode:
         with open_dict(cfg):
-            cfg.decode = {str(t): {str(k): v for k, v in o.items()} for t, o in decode.items()}
+            cfg.decode = task_options(decode, "--decode")
     holder: dict[str, Any] = {}
     evaluate(cfg, keep=holder)  # its data module carries the checkpoint's grid
     grid = holder["datamodule"].grid
@@ -281,8 +282,10 @@ def score_runs(
     to ``RUN/real_composite.json`` (atomically, with the settings it was scored at) and return
     them, or for a run that could not be scored (no best checkpoint, a checkpoint that does not
     load, a decode option it lacks) why."""
+    from bevmtl.checkpoint import task_options
+
     read_composite_info(root)  # a missing or unbuilt composite fails before any model is loaded
-    decode = {str(t): dict(o) for t, o in (decode or {}).items()}
+    decode = task_options(decode, "--decode")
     done: list[tuple[Path, dict[str, float] | str]] = []
     for run in _run_folders(runs):
         ckpt = _best_checkpoint(run)

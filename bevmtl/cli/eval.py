@@ -41,6 +41,7 @@ from bevmtl.checkpoint import (
     apply_test_time_augmentation,
     load_with_data,
     names,
+    task_options,
 )
 from bevmtl.cli.common import cli_errors
 from bevmtl.config import register_resolvers
@@ -164,8 +165,10 @@ class SweepPlan:
     def __init__(self, entries: Sequence[tuple[str, str, list[Any]]], model: Any) -> None:
         tasks = dict(model.named_tasks())
         self.entries = list(entries)
-        self.metrics = {
-            (name, option, i): tasks[name].metric_set()
+        param = next(model.parameters(), None)
+        device = param.device if param is not None else torch.device("cpu")
+        self.metrics = {  # where the model is, as Task.metrics puts its own
+            (name, option, i): tasks[name].metric_set().to(device)
             for name, option, values in self.entries
             for i in range(len(values))
         }
@@ -175,16 +178,7 @@ class SweepPlan:
         """``sweep`` (task -> decode option -> list of values, e.g. ``eval.yaml``'s ``sweep``;
         ``None`` or empty: nothing to sweep). ``ConfigError`` naming ``where``, the task and the
         option for an unknown task or option, a value the option refuses, or no list."""
-        from omegaconf import DictConfig, ListConfig, OmegaConf
-
-        if isinstance(sweep, DictConfig | ListConfig):
-            sweep = OmegaConf.to_container(sweep, resolve=True)
-        if not sweep:
-            return cls([], model)
-        if not isinstance(sweep, Mapping) or any(
-            not isinstance(v, Mapping) for v in sweep.values()
-        ):
-            raise ConfigError(f"{where}: expected task -> {{option: [values]}}, got {sweep!r}")
+        sweep = task_options(sweep, where, "[values]")
         tasks = dict(model.named_tasks())
         entries = []
         for name, options in sweep.items():
@@ -232,11 +226,7 @@ class SweepPlan:
                     out = outputs[name]
                     if option in task.forward_decode_options() and value != before:
                         out = model(batch)[name]
-                    metrics = self.metrics[(name, option, i)]
-                    first = next(iter(out.values()), None)
-                    if first is not None:
-                        metrics.to(first.device)  # where the outputs are (Task.metrics does too)
-                    task.update(metrics, out, targets)
+                    task.update(self.metrics[(name, option, i)], out, targets)
             finally:
                 task.set_decode_options({option: before})
 
