@@ -21,8 +21,8 @@ as in semantic-kitti-api, never a mean over frames or batches):
   predictions (``points_from_cells``); points outside the grid count as predicted static.
 * ``point_iou_in_grid``: the same over points inside the grid only.
 
-``points_from_cells`` and ``MotionSegTask.decode`` are the one decoding path shared by training,
-evaluation and deployment. Nothing here imports Lightning or Hydra.
+``points_from_cells``, ``grow_from_seeds`` and ``MotionSegTask.decode`` are the one decoding path
+shared by training, evaluation and deployment. Nothing here imports Lightning or Hydra.
 """
 
 from __future__ import annotations
@@ -49,6 +49,7 @@ __all__ = [
     "PointMovingIoU",
     "StageMetrics",
     "cell_frequencies",
+    "grow_from_seeds",
     "points_from_cells",
 ]
 
@@ -224,6 +225,44 @@ def _metric_collection() -> MetricCollection:
     )
 
 
+def _dilate8(mask: Tensor) -> Tensor:
+    """``mask (B, H, W) bool`` dilated by a 3 x 3 square (each cell ORs its 8 neighbours), by
+    shifted ORs: on one CPU core a tenth of a 3 x 3 max-pool's time at 480 x 320."""
+    rows = mask.clone()
+    rows[:, 1:] |= mask[:, :-1]
+    rows[:, :-1] |= mask[:, 1:]
+    out = rows.clone()
+    out[:, :, 1:] |= rows[:, :, :-1]
+    out[:, :, :-1] |= rows[:, :, 1:]
+    return out
+
+
+def grow_from_seeds(seeds: Tensor, region: Tensor, check_every: int = 8) -> Tensor:
+    """``(B, H, W) bool``: the cells of ``region`` (``(B, H, W) bool``) connected to a cell of
+    ``seeds & region`` through cells of ``region``, 8-neighbour, each sample alone (hysteresis,
+    as in Canny's edge linking): whole connected regions are kept or dropped, never cut.
+
+    Morphological reconstruction (dilate, then cut back to the region, until nothing changes),
+    so it runs on any device without a labelling library. The number of rounds is the largest
+    geodesic distance (in cells) from a seed across its region, checked for a fixed point every
+    ``check_every`` rounds (one host sync per check, not per round).
+    """
+    if seeds.shape != region.shape or seeds.ndim != 3:
+        raise ValueError(
+            f"seeds {tuple(seeds.shape)} and region {tuple(region.shape)} must both be (B, H, W)"
+        )
+    region = region.bool()
+    grown = seeds.bool() & region
+    if not bool(grown.any()):
+        return grown
+    while True:
+        before = grown
+        for _ in range(check_every):
+            grown = _dilate8(grown) & region
+        if torch.equal(grown, before):  # monotone and bounded by the region: a fixed point
+            return grown
+
+
 def _static_without_past(frames: Tensor, logits: Tensor) -> Tensor:
     """``logits (B, 2, H, W)`` with every cell of the windows whose past frames equal frame t
     (``frames (B, T, C, H, W)``, T >= 2, bit for bit: the padding copies the scan) set to a sure
@@ -252,6 +291,12 @@ class MotionSegTask(Task):
         threshold: a cell is moving when its softmax moving probability exceeds this, in
             (0, 1); 0.5 is argmax. The operating point: a decode option (``decode_options``),
             changeable after training, e.g. ``bevmtl-eval +decode.motion.threshold=0.8``.
+        seed_threshold: hysteresis, in [0, 1): a connected region (8-neighbour) of cells above
+            ``threshold`` is moving only where one of its cells' moving probability exceeds
+            this (``grow_from_seeds``); a region the network is nowhere sure of is static,
+            while a region it is sure of somewhere keeps its weaker edges. At or below
+            ``threshold`` (0, the default) every region holds such a cell: plain
+            thresholding. A decode option like ``threshold``.
         static_without_past: outside training, a window whose past frames all equal frame t
             (a sequence or stream start, where the padding repeats the scan) is decoded static
             in every cell: nothing in it can show motion, so a cell called moving there is
@@ -275,9 +320,11 @@ class MotionSegTask(Task):
         metrics_on_train: bool = True,
         threshold: float = 0.5,
         static_without_past: bool = True,
+        seed_threshold: float = 0.0,
     ) -> None:
         super().__init__(metrics_on_train)
         self.threshold = threshold
+        self.seed_threshold = seed_threshold
         self.static_without_past = bool(static_without_past)
         if use_backbone_encoder not in (True, False, "auto"):
             raise ValueError(
@@ -408,16 +455,33 @@ class MotionSegTask(Task):
             raise ValueError(f"MotionSegTask.threshold must lie in (0, 1), got {value!r}")
         self._threshold = t
 
+    @property
+    def seed_threshold(self) -> float:
+        """The moving probability some cell of a region must exceed, in [0, 1) (hysteresis)."""
+        return self._seed_threshold
+
+    @seed_threshold.setter
+    def seed_threshold(self, value: float) -> None:
+        t = float(value)
+        if not 0.0 <= t < 1.0:
+            raise ValueError(f"MotionSegTask.seed_threshold must lie in [0, 1), got {value!r}")
+        self._seed_threshold = t
+
     def decode_options(self) -> dict[str, Any]:
-        return {"threshold": self.threshold, "static_without_past": self.static_without_past}
+        return {
+            "threshold": self.threshold,
+            "seed_threshold": self.seed_threshold,
+            "static_without_past": self.static_without_past,
+        }
 
     def forward_decode_options(self) -> tuple[str, ...]:
         return ("static_without_past",)  # applied to the logits in forward
 
     @torch.no_grad()
     def decode(self, outputs: Mapping[str, Tensor]) -> dict[str, Tensor]:
-        """``{"moving": (B, H, W) bool (moving probability > threshold; argmax at 0.5),
-        "prob": (B, H, W) float moving probability}``."""
+        """``{"moving": (B, H, W) bool (moving probability > threshold, argmax at 0.5, in
+        regions holding a cell above seed_threshold), "prob": (B, H, W) float moving
+        probability}``."""
         logits = outputs["logits"]
         if logits.ndim != 4 or logits.shape[1] != 2:
             raise ValueError(f"expected logits (B, 2, H, W), got {tuple(logits.shape)}")
@@ -429,6 +493,10 @@ class MotionSegTask(Task):
             moving = logits[:, MOVING] > logits[:, STATIC]
         else:
             moving = (logits[:, MOVING].float() - logits[:, STATIC].float()) > margin
+        if self.seed_threshold > self.threshold:  # at or below it every region is its own seed
+            seed_margin = math.log(self.seed_threshold / (1.0 - self.seed_threshold))
+            seeds = (logits[:, MOVING].float() - logits[:, STATIC].float()) > seed_margin
+            moving = grow_from_seeds(seeds, moving)
         return {"moving": moving, "prob": logits.float().softmax(dim=1)[:, MOVING]}
 
     def merge_mirrored(
@@ -507,7 +575,9 @@ class MotionSegTask(Task):
             "classes": ["static", "moving"],
             "decode": (
                 "moving where logit_moving - logit_static > ln(t / (1 - t)) per cell, t = "
-                "decode_options.threshold (0.5: argmax); points take their cell's; with "
+                "decode_options.threshold (0.5: argmax), kept only in the 8-connected regions "
+                "of such cells that hold a cell with p_moving > decode_options.seed_threshold "
+                "(hysteresis; none at or below threshold); points take their cell's; with "
                 "decode_options.static_without_past, a window whose past frames equal frame t "
                 "is static everywhere (in the graph)"
             ),

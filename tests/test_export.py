@@ -161,7 +161,12 @@ def test_manifest_records_what_deployment_needs(exported: Any, tiny_ckpt: Path) 
     assert motion["classes"] == ["static", "moving"]
     assert motion["point_labels"] == {"static": 9, "moving": 251}
     assert "argmax" in motion["decode"]
-    assert motion["decode_options"] == {"threshold": 0.5, "static_without_past": True}
+    assert motion["decode_options"] == {  # conf/task/motion.yaml's, as the checkpoint ran
+        "threshold": 0.5,
+        "seed_threshold": 0.9,
+        "static_without_past": True,
+    }
+    assert "seed_threshold" in motion["decode"]
     assert m["test_time_augmentation"] == "none"  # tta=mirror puts both views into the graph
     assert (m["opset"], m["ir_version"], m["exporter"]) == (17, 8, "torchscript")
     assert m["libraries"]["onnx"] == onnx.__version__ and m["libraries"]["torch"]

@@ -23,6 +23,7 @@ from bevmtl.tasks.motion import (
     MovingIoU,
     PointMovingIoU,
     cell_frequencies,
+    grow_from_seeds,
     points_from_cells,
 )
 
@@ -313,6 +314,87 @@ def test_decode_threshold_cuts_the_moving_probability():
         assert 0 < int(moving.sum()) < moving.numel()
 
 
+def test_grow_from_seeds_keeps_whole_8_connected_regions_holding_a_seed():
+    region = torch.tensor(
+        [
+            [1, 1, 0, 0, 0, 1, 1],
+            [0, 0, 1, 0, 0, 0, 1],  # (1, 2) touches (0, 1) diagonally only
+            [0, 0, 0, 1, 0, 0, 0],  # and (2, 3) touches (1, 2): one region of four cells
+            [1, 0, 0, 0, 0, 0, 0],
+        ],
+        dtype=torch.bool,
+    )[None]
+    seeds = torch.zeros_like(region)
+    seeds[0, 2, 3] = True  # the far end of the diagonal chain
+    seeds[0, 3, 6] = True  # outside the region: seeds nothing
+    expected = torch.zeros_like(region)
+    expected[0, [0, 0, 1, 2], [0, 1, 2, 3]] = True
+    assert torch.equal(grow_from_seeds(seeds, region), expected)
+    assert torch.equal(grow_from_seeds(seeds, region, check_every=1), expected)
+    assert not grow_from_seeds(torch.zeros_like(region), region).any()
+    assert torch.equal(grow_from_seeds(region, region), region)  # every cell its own seed
+    # each sample alone: a seed in sample 0 grows nothing in sample 1's identical region
+    both = torch.cat([region, region])
+    grown = grow_from_seeds(torch.cat([seeds, torch.zeros_like(seeds)]), both)
+    assert torch.equal(grown[0], expected[0]) and not grown[1].any()
+    # a region longer than many check rounds (a 1-cell-wide snake of 60 cells) is followed
+    snake = torch.zeros(1, 7, 20, dtype=torch.bool)
+    snake[0, 0::2, :] = True
+    snake[0, 1, 19] = snake[0, 3, 0] = snake[0, 5, 19] = True
+    tip = torch.zeros_like(snake)
+    tip[0, 6, 0] = True
+    assert torch.equal(grow_from_seeds(tip, snake), snake)
+    with pytest.raises(ValueError, match=r"must both be \(B, H, W\)"):
+        grow_from_seeds(seeds[0], region[0])
+
+
+def test_grow_from_seeds_equals_connected_component_labelling():
+    ndimage = pytest.importorskip("scipy.ndimage")
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+    from hypothesis.extra import numpy as hnp
+
+    masks = hnp.arrays(np.bool_, st.tuples(st.integers(1, 9), st.integers(1, 9)))
+
+    @settings(max_examples=200, deadline=None, derandomize=True)
+    @given(region=masks, seed_draw=st.integers(0, 2**32 - 1))
+    def check(region: np.ndarray, seed_draw: int) -> None:
+        seeds = np.random.default_rng(seed_draw).random(region.shape) < 0.1
+        labels, n = ndimage.label(region, structure=np.ones((3, 3), dtype=bool))
+        keep = np.zeros(n + 1, dtype=bool)
+        keep[np.unique(labels[seeds & region])] = True
+        keep[0] = False
+        grown = grow_from_seeds(torch.from_numpy(seeds)[None], torch.from_numpy(region)[None])
+        assert np.array_equal(grown[0].numpy(), keep[labels])
+
+    check()
+
+
+def test_decode_seed_threshold_keeps_regions_sure_somewhere():
+    # moving probabilities along one row: 0.75 and 0.6 side by side (one region), a static gap,
+    # then 0.7 alone; logits l_moving = ln(p / (1 - p)), l_static = 0
+    probs = torch.tensor([0.75, 0.6, 0.1, 0.7])
+    logits = torch.stack([torch.zeros(4), (probs / (1 - probs)).log()])[None, :, None]
+    decode = {"logits": logits}  # (1, 2, 1, 4)
+    cases = (
+        (0.0, [True, True, False, True]),  # off: plain thresholding at 0.5
+        (0.5, [True, True, False, True]),  # at the threshold: every region is its own seed
+        (0.72, [True, True, False, False]),  # 0.6 stays with its 0.75; the lone 0.7 goes
+        (0.8, [False, False, False, False]),
+    )
+    for seed, expected in cases:
+        task = MotionSegTask(StandInHead(), seed_threshold=seed)
+        assert task.decode(decode)["moving"].flatten().tolist() == expected, seed
+    task = MotionSegTask(StandInHead(), threshold=0.65, seed_threshold=0.72)
+    assert task.decode(decode)["moving"].flatten().tolist() == [True, False, False, False]
+    task.set_decode_options({"seed_threshold": "0.2"})  # a command line gives strings
+    assert task.seed_threshold == 0.2
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(ValueError, match=r"seed_threshold must lie in \[0, 1\)"):
+            task.set_decode_options({"seed_threshold": bad})
+    assert task.seed_threshold == 0.2
+
+
 def test_decode_options_cast_validate_and_name_the_choices():
     from omegaconf import OmegaConf
 
@@ -321,7 +403,11 @@ def test_decode_options_cast_validate_and_name_the_choices():
     from bevmtl.models.multitask import MultiTaskModel
 
     task = MotionSegTask(StandInHead())
-    assert task.decode_options() == {"threshold": 0.5, "static_without_past": True}
+    assert task.decode_options() == {
+        "threshold": 0.5,
+        "seed_threshold": 0.0,
+        "static_without_past": True,
+    }
     task.set_decode_options({"threshold": "0.8"})  # a command line gives strings
     assert task.threshold == 0.8 and task.decode_options()["threshold"] == 0.8
     task.set_decode_options({"static_without_past": "false"})  # not bool("false")
@@ -330,7 +416,7 @@ def test_decode_options_cast_validate_and_name_the_choices():
     assert task.static_without_past is True
     with pytest.raises(ValueError, match="static_without_past='maybe': not a bool"):
         task.set_decode_options({"static_without_past": "maybe"})
-    known = r"\['static_without_past', 'threshold'\]"
+    known = r"\['seed_threshold', 'static_without_past', 'threshold'\]"
     with pytest.raises(ValueError, match=rf"no decode option 'thresh'; it has {known}"):
         task.set_decode_options({"thresh": 0.3})
     with pytest.raises(ValueError, match="threshold='high': not a float"):
