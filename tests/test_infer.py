@@ -158,8 +158,12 @@ def test_infer_cli_decode_option_moves_the_operating_point(
 ) -> None:
     """``--decode motion.threshold=t``: a point is moving where its cell's moving probability
     exceeds t, computed here from the batch logits; t is the 90th percentile of those
-    probabilities, so the predictions differ from the default's."""
+    probabilities, so the predictions differ from the default's. With ``seed_threshold=s`` as
+    well, only the regions above t that hold a cell above s (``grow_from_seeds``)."""
+    import torch
+
     from bevmtl.cli.infer import main
+    from bevmtl.tasks.motion import grow_from_seeds
 
     seq_dir = tiny_root / "sequences" / "01"
     batch = _batch_predictions(tiny_datamodule(tiny_root), ckpt)
@@ -167,18 +171,30 @@ def test_infer_cli_decode_option_moves_the_operating_point(
     t = float(np.quantile(1.0 / (1.0 + np.exp(-np.concatenate([d.ravel() for d in diff]))), 0.9))
     assert abs(t - 0.5) > 1e-3
     args = ["--ckpt", str(ckpt), "--sequence", str(seq_dir), "--out", str(tmp_path / "a")]
-    assert main([*args, "--decode", f"motion.threshold={t!r}"]) == 0
+    plain = ["--decode", f"motion.threshold={t!r}", "--decode", "motion.seed_threshold=0"]
+    assert main([*args, *plain]) == 0
+    # seeds at the 99th percentile: some regions above t hold one, some do not
+    s = float(np.quantile(1.0 / (1.0 + np.exp(-np.concatenate([d.ravel() for d in diff]))), 0.99))
+    hysteresis = ["--decode", f"motion.threshold={t!r}", "--decode", f"motion.seed_threshold={s!r}"]
+    out_b = ["--out", str(tmp_path / "b")]
+    assert main([*args[:-2], *out_b, *hysteresis]) == 0
     seq = SemanticKITTISequence(seq_dir)
-    changed = 0
+    changed = dropped = 0
     for i, (ref, d) in enumerate(zip(batch, diff, strict=True)):
         cells = ref["cells"]
-        mask = d.ravel() > np.log(t / (1.0 - t))
-        expected = np.where(cells >= 0, mask[np.maximum(cells, 0)], False)
+        above = d > np.log(t / (1.0 - t))  # (H, W)
+        grown = grow_from_seeds(
+            torch.from_numpy(d > np.log(s / (1.0 - s)))[None], torch.from_numpy(above)[None]
+        )[0].numpy()
         name = f"{seq.frame_ids[i]:06d}.label"
-        sem, _ = read_label(tmp_path / "a" / "sequences" / "01" / "predictions" / name)
-        np.testing.assert_array_equal(sem, np.where(expected, RAW_MOVING, RAW_STATIC))
-        changed += int(np.count_nonzero(expected != ref["flags"]))
-    assert changed > 0
+        for run, mask in (("a", above.ravel()), ("b", grown.ravel())):
+            expected = np.where(cells >= 0, mask[np.maximum(cells, 0)], False)
+            sem, _ = read_label(tmp_path / run / "sequences" / "01" / "predictions" / name)
+            np.testing.assert_array_equal(sem, np.where(expected, RAW_MOVING, RAW_STATIC))
+        plain_flags = np.where(cells >= 0, above.ravel()[np.maximum(cells, 0)], False)
+        changed += int(np.count_nonzero(plain_flags != ref["flags"]))
+        dropped += int(np.count_nonzero(above & ~grown))
+    assert changed > 0 and dropped > 0
     capsys.readouterr()
     for bad, message in (
         ("motion.threshold", "--decode takes TASK.OPTION=VALUE"),
@@ -197,10 +213,12 @@ def test_from_export_applies_the_manifest_operating_point(export_dir: Path, tmp_
 
     from bevmtl.infer import StreamingSegmenter
 
-    assert StreamingSegmenter.from_export(export_dir).tasks["motion"].threshold == 0.5
+    task = StreamingSegmenter.from_export(export_dir).tasks["motion"]
+    assert (task.threshold, task.seed_threshold) == (0.5, 0.9)  # conf/task/motion.yaml's
     copy = Path(shutil.copytree(export_dir, tmp_path / "export"))
     manifest = json.loads((copy / "manifest.json").read_text(encoding="utf-8"))
     assert manifest["tasks"]["motion"]["decode_options"]["threshold"] == 0.5
-    manifest["tasks"]["motion"]["decode_options"] = {"threshold": 0.85}
+    manifest["tasks"]["motion"]["decode_options"] = {"threshold": 0.85, "seed_threshold": 0.95}
     (copy / "manifest.json").write_text(json.dumps(manifest), encoding="utf-8")
-    assert StreamingSegmenter.from_export(copy).tasks["motion"].threshold == 0.85
+    task = StreamingSegmenter.from_export(copy).tasks["motion"]
+    assert (task.threshold, task.seed_threshold) == (0.85, 0.95)
