@@ -12,7 +12,8 @@ evidence just outside the mask). Seen-through points are
   through: space an object left, which a receding object shows and the one-way test cannot.
 
 It prints, per decode threshold (``--thresholds``: the task's ``threshold`` decode option,
-the moving probability above which a cell is moving), evidence kind, window and evidence
+the moving probability above which a cell is moving, in the regions its ``seed_threshold``
+keeps: the checkpoint's own, or ``--seed-threshold``), evidence kind, window and evidence
 threshold, the moving IoU, recall and false positives per scan; ``--taus ''`` prints only the
 ungated rows, an operating-point sweep. ``--points`` scores points as ``bevmtl-composite
 score`` does (every labelled point of frame t; points outside the grid are predicted static;
@@ -159,16 +160,28 @@ def analysis_arguments(description: str) -> argparse.ArgumentParser:
     p.add_argument(
         "--tta", choices=TEST_TIME_AUGMENTATIONS, default="none", help="test-time augmentation"
     )
+    p.add_argument(
+        "--seed-threshold",
+        type=float,
+        default=None,
+        help="the motion task's hysteresis (decode option seed_threshold; 0: plain "
+        "thresholding); default: the checkpoint's own",
+    )
     return p
 
 
-def load_for_analysis(ckpt: Path, tta: str) -> tuple[Any, dict[str, Any], BEVGrid, BEVEncoder]:
+def load_for_analysis(
+    ckpt: Path, tta: str, seed_threshold: float | None = None
+) -> tuple[Any, dict[str, Any], BEVGrid, BEVEncoder]:
     """``(model in eval mode with tta set, stored config, grid, encoder)`` of a checkpoint: the
-    grid, channels and label rule it was trained with, as ``bevmtl-eval`` uses them; one torch
-    thread (the windows come one at a time)."""
+    grid, channels and label rule it was trained with, as ``bevmtl-eval`` uses them, and its
+    motion task's ``seed_threshold`` unless one is given; one torch thread (the windows come
+    one at a time)."""
     torch.set_num_threads(1)
     model, cfg = load_model(ckpt)
     model.eval()
+    if seed_threshold is not None:
+        model.set_decode_options({"motion": {"seed_threshold": seed_threshold}})
     grid = grid_from_config(cfg, str(ckpt))
     model.set_test_time_augmentation(tta, grid)
     data = cfg.get("data", {})
@@ -198,7 +211,7 @@ def main() -> None:
                 rows += instance_rows(load_window(seq, t, 3), grid)
         print_instances(rows)
         return
-    model, cfg, grid, encoder = load_for_analysis(args.ckpt, args.tta)
+    model, cfg, grid, encoder = load_for_analysis(args.ckpt, args.tta, args.seed_threshold)
     data = cfg.get("data", {})
     label_map = MotionLabelMap.default()
     windows = [int(k) for k in args.windows.split(",") if k] or [0]

@@ -8,6 +8,12 @@ how far an object may have moved in one scan, 10 Hz). A cell stays moving where 
 threshold, i.e. where ``min(p_t, max_k(p_(t-1)))`` does. Windows t < 2 keep their own answer
 (window 0 repeats one scan and is decoded static; window 1's predecessor is window 0).
 
+With a seed threshold S above the threshold (the checkpoint's ``seed_threshold``, the motion
+task's hysteresis, or ``--seed-threshold``; 0 turns it off), the rule applies to the seeds
+instead: a connected region of cells with ``p_t`` above the threshold is moving where it holds
+a cell with ``p_t > S`` that window t-1 calls moving too (``max_k(p_(t-1))`` above the
+threshold); with k = 0 that is the task's own decoding (``grow_from_seeds``).
+
 Scored as ``bevmtl-composite score`` does with ``--points`` (moving IoU and recall pooled over
 the ``--movers`` sequences, false-positive points per scan over every sequence, inside the
 encoder's grid), else in BEV cells with the moving labels of each sequence's first window
@@ -34,6 +40,7 @@ from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
 from bevmtl.data.motion import relative_transform
 from bevmtl.data.semantickitti import SemanticKITTISequence, load_window
 from bevmtl.geometry import BEVGrid
+from bevmtl.tasks.motion import grow_from_seeds
 
 
 def carry_forward(
@@ -65,7 +72,8 @@ def main() -> None:
     p.add_argument("--windows", default="0,7,15,21", help="k (cells); 0: no temporal gate")
     p.add_argument("--thresholds", default="0.5,0.7,0.9", help="moving-probability thresholds")
     args = p.parse_args()
-    model, cfg, grid, encoder = load_for_analysis(args.ckpt, args.tta)
+    model, cfg, grid, encoder = load_for_analysis(args.ckpt, args.tta, args.seed_threshold)
+    seed = float(model.tasks["motion"].seed_threshold)
     data = cfg.get("data", {})
     label_map = MotionLabelMap.default()
     ks = [int(k) for k in args.windows.split(",")]
@@ -96,11 +104,20 @@ def main() -> None:
                     motion[motion == MOVING] = IGNORE
             truth, labelled = motion == MOVING, motion != IGNORE
             for k in ks:
-                gated = prob
+                widened = None
                 if k > 0 and carried is not None:
-                    gated = np.minimum(prob, ndimage.maximum_filter(carried, size=k))
+                    widened = ndimage.maximum_filter(carried, size=k)
                 for thr in thresholds:
-                    moving = (gated > thr).reshape(-1)
+                    if seed > thr:  # hysteresis: the previous window must agree on a seed
+                        seeds = prob > seed
+                        if widened is not None:
+                            seeds &= widened > thr
+                        region = torch.from_numpy(prob > thr)[None]
+                        grown = grow_from_seeds(torch.from_numpy(seeds)[None], region)
+                        moving = grown[0].numpy().reshape(-1)
+                    else:
+                        gated = prob if widened is None else np.minimum(prob, widened)
+                        moving = (gated > thr).reshape(-1)
                     if args.points:
                         pred = np.zeros(len(motion), dtype=bool)
                         pred[ok_cells] = moving[enc.cells[ok_cells]]
@@ -115,6 +132,7 @@ def main() -> None:
                         row[1] += fp
                         row[2] += int(np.count_nonzero(~pred & truth & labelled))
     unit = "points" if args.points else "cells"
+    print(f"seed threshold {seed:g}" + (" (hysteresis where above the threshold)" if seed else ""))
     print(f"| threshold | k (cells) | moving IoU | recall | FP {unit} per scan |")
     print("|---|---|---|---|---|")
     for (thr, k), (tp, fp, fn, fp_all, scans) in sorted(tally.items()):

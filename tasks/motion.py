@@ -22,7 +22,8 @@ as in semantic-kitti-api, never a mean over frames or batches):
 * ``point_iou_in_grid``: the same over points inside the grid only.
 
 ``points_from_cells``, ``grow_from_seeds`` and ``MotionSegTask.decode`` are the one decoding path
-shared by training, evaluation and deployment. Nothing here imports Lightning or Hydra.
+shared by training, evaluation and deployment (the metrics also take raw logits, read by argmax,
+for use outside a task). Nothing here imports Lightning or Hydra.
 """
 
 from __future__ import annotations
@@ -96,7 +97,9 @@ def cell_frequencies(label_maps: Iterable[Any]) -> list[float]:
 
 
 def _predicted_moving(preds: Tensor) -> Tensor:
-    """``(B, H, W) bool`` from a mask ``(B, H, W)`` or logits ``(B, 2, H, W)``."""
+    """``(B, H, W) bool`` from a mask ``(B, H, W)`` or logits ``(B, 2, H, W)``. Logits are read
+    by argmax, a convenience for the metrics used alone: no decode option (threshold, seeds)
+    applies; the task always passes ``decode``'s mask."""
     if preds.ndim == 4:
         return preds.argmax(dim=1) == MOVING
     return preds.bool()
@@ -245,12 +248,16 @@ def grow_from_seeds(seeds: Tensor, region: Tensor, check_every: int = 8) -> Tens
     Morphological reconstruction (dilate, then cut back to the region, until nothing changes),
     so it runs on any device without a labelling library. The number of rounds is the largest
     geodesic distance (in cells) from a seed across its region, checked for a fixed point every
-    ``check_every`` rounds (one host sync per check, not per round).
+    ``check_every`` rounds (one host sync per check, not per round): tens for the blobs a motion
+    network marks, but a one-cell-wide serpentine filling the grid would take H x W / 2 rounds
+    (about 0.2 ms each at 480 x 320 on one CPU core).
     """
     if seeds.shape != region.shape or seeds.ndim != 3:
         raise ValueError(
             f"seeds {tuple(seeds.shape)} and region {tuple(region.shape)} must both be (B, H, W)"
         )
+    if check_every < 1:
+        raise ValueError(f"check_every must be >= 1, got {check_every}")
     region = region.bool()
     grown = seeds.bool() & region
     if not bool(grown.any()):

@@ -591,18 +591,22 @@ def test_evaluation_figures_are_the_task_metrics(
     exported: Any, tiny_root: Path, tiny_datamodule: Any
 ) -> None:
     """The table's motion figures are what the motion task's metrics give for the PyTorch
-    model's argmax on every validation window (the evaluation goes through the Task contract)."""
+    model's decoded masks (the checkpoint's decode options: threshold and seeds) on every
+    validation window (the evaluation goes through the Task contract)."""
     from bevmtl.checkpoint import load_model
     from bevmtl.tasks.motion import MovingIoU, PointMovingIoU
 
     model, _ = load_model(exported.manifest["checkpoint"])
+    task = model.tasks["motion"]
+    assert task.seed_threshold == 0.9  # conf/task/motion.yaml's hysteresis is in the table
     iou, skip, point = MovingIoU(), MovingIoU(skip_empty_frames=True), PointMovingIoU()
     for sample in _val_windows(tiny_datamodule(tiny_root)):
         with torch.no_grad():
-            logits = model({"bev": sample["bev"][None]})["motion"]["logits"]
-        iou.update(logits, sample["motion"][None])
-        skip.update(logits, sample["motion"][None])
-        point.update(logits, [sample["point_cells"]], [sample["point_motion"]])
+            raw = model({"bev": sample["bev"][None]})["motion"]
+        moving = task.decode(raw)["moving"]
+        iou.update(moving, sample["motion"][None])
+        skip.update(moving, sample["motion"][None])
+        point.update(moving, [sample["point_cells"]], [sample["point_motion"]])
     row = {r.name: r for r in exported.rows}["FP32 PyTorch (CPU)"]
     assert row.windows == 6 and row.metrics["windows"] == 6
     assert row.metrics["motion/bev_iou"] == pytest.approx(float(iou.compute()), abs=1e-6)

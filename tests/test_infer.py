@@ -187,13 +187,13 @@ def test_infer_cli_decode_option_moves_the_operating_point(
             torch.from_numpy(d > np.log(s / (1.0 - s)))[None], torch.from_numpy(above)[None]
         )[0].numpy()
         name = f"{seq.frame_ids[i]:06d}.label"
+        flags = {}
         for run, mask in (("a", above.ravel()), ("b", grown.ravel())):
-            expected = np.where(cells >= 0, mask[np.maximum(cells, 0)], False)
+            flags[run] = np.where(cells >= 0, mask[np.maximum(cells, 0)], False)
             sem, _ = read_label(tmp_path / run / "sequences" / "01" / "predictions" / name)
-            np.testing.assert_array_equal(sem, np.where(expected, RAW_MOVING, RAW_STATIC))
-        plain_flags = np.where(cells >= 0, above.ravel()[np.maximum(cells, 0)], False)
-        changed += int(np.count_nonzero(plain_flags != ref["flags"]))
-        dropped += int(np.count_nonzero(above & ~grown))
+            np.testing.assert_array_equal(sem, np.where(flags[run], RAW_MOVING, RAW_STATIC))
+        changed += int(np.count_nonzero(flags["a"] != ref["flags"]))
+        dropped += int(np.count_nonzero(flags["a"] & ~flags["b"]))  # points the seeds drop
     assert changed > 0 and dropped > 0
     capsys.readouterr()
     for bad, message in (

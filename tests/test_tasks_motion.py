@@ -346,6 +346,8 @@ def test_grow_from_seeds_keeps_whole_8_connected_regions_holding_a_seed():
     assert torch.equal(grow_from_seeds(tip, snake), snake)
     with pytest.raises(ValueError, match=r"must both be \(B, H, W\)"):
         grow_from_seeds(seeds[0], region[0])
+    with pytest.raises(ValueError, match="check_every must be >= 1, got 0"):
+        grow_from_seeds(seeds, region, check_every=0)
 
 
 def test_grow_from_seeds_equals_connected_component_labelling():

@@ -35,7 +35,7 @@ threshold: 0.5
 # hysteresis: a connected region of cells above threshold is moving only where one of its cells
 # exceeds seed_threshold (0: off, plain thresholding). 0.9 was chosen on the synthetic validation
 # (main job, seeds 0 / 1: 0.699 / 0.709 against 0.688 / 0.713 plain); on real scans it drops the
-# regions the network is nowhere sure of, most false positives (README: "Real data")
+# regions the network is nowhere sure of, most false positives (README: "Hysteresis")
 seed_threshold: 0.9
 # outside training, a window whose past frames all repeat frame t (a sequence or stream start)
 # is decoded static: it shows no motion. In the network's forward pass, so in an export too.
