@@ -578,3 +578,19 @@ def test_a_window_whose_past_repeats_frame_t_is_static_outside_training() -> Non
         torch.testing.assert_close(
             single(None, {"bev": alone})["logits"], single.head(alone)["logits"]
         )
+
+
+def test_a_checkpoint_saved_before_seed_threshold_decodes_plain(tiny_ckpt: Path) -> None:
+    """The class default (0: plain thresholding) is what a stored config without the key gets,
+    so a checkpoint saved before hysteresis decodes as it was trained; the config's 0.9 is what
+    a new one stores."""
+    import copy
+
+    from bevmtl.checkpoint import build_model, read_checkpoint, stored_config
+
+    config = stored_config(read_checkpoint(tiny_ckpt), tiny_ckpt)
+    assert config["model"]["tasks"]["motion"]["seed_threshold"] == 0.9
+    old = copy.deepcopy(config["model"])
+    del old["tasks"]["motion"]["seed_threshold"]
+    assert build_model(old, "old").tasks["motion"].seed_threshold == 0.0
+    assert build_model(config["model"], "new").tasks["motion"].seed_threshold == 0.9
