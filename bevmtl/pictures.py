@@ -57,10 +57,8 @@ def decode_sample(model: MultiTaskModel, sample: Mapping[str, Any]) -> dict[str,
     """
     from bevmtl.tasks.base import one_sample
 
-    param = next(model.parameters(), None)
-    device = param.device if param is not None else torch.device("cpu")
     with torch.inference_mode():
-        raw = model({"bev": sample["bev"][None].to(device)})
+        raw = model({"bev": sample["bev"][None].to(model.device)})
         return {
             name: {k: v.cpu() for k, v in one_sample(task.decode(raw[name]), 0).items()}
             for name, task in model.named_tasks()

@@ -228,6 +228,23 @@ def _metric_collection() -> MetricCollection:
     )
 
 
+def _logit(p: float) -> float:
+    """``ln(p / (1 - p))``: two-class softmax ``p_moving > p`` is ``l_moving - l_static`` above
+    it."""
+    return math.log(p / (1.0 - p))
+
+
+def _probability(name: str, value: Any, zero_allowed: bool) -> float:
+    """``value`` as a float in (0, 1), or [0, 1) with ``zero_allowed``; ``ValueError`` naming
+    ``MotionSegTask.<name>`` otherwise (NaN included)."""
+    t = float(value)
+    low_ok = t >= 0.0 if zero_allowed else t > 0.0  # both false for NaN
+    if not (low_ok and t < 1.0):
+        interval = "[0, 1)" if zero_allowed else "(0, 1)"
+        raise ValueError(f"MotionSegTask.{name} must lie in {interval}, got {value!r}")
+    return t
+
+
 def _dilate8(mask: Tensor) -> Tensor:
     """``mask (B, H, W) bool`` dilated by a 3 x 3 square (each cell ORs its 8 neighbours), by
     shifted ORs: on one CPU core a tenth of a 3 x 3 max-pool's time at 480 x 320."""
@@ -457,10 +474,7 @@ class MotionSegTask(Task):
 
     @threshold.setter
     def threshold(self, value: float) -> None:
-        t = float(value)
-        if not 0.0 < t < 1.0:
-            raise ValueError(f"MotionSegTask.threshold must lie in (0, 1), got {value!r}")
-        self._threshold = t
+        self._threshold = _probability("threshold", value, zero_allowed=False)
 
     @property
     def seed_threshold(self) -> float:
@@ -469,10 +483,7 @@ class MotionSegTask(Task):
 
     @seed_threshold.setter
     def seed_threshold(self, value: float) -> None:
-        t = float(value)
-        if not 0.0 <= t < 1.0:
-            raise ValueError(f"MotionSegTask.seed_threshold must lie in [0, 1), got {value!r}")
-        self._seed_threshold = t
+        self._seed_threshold = _probability("seed_threshold", value, zero_allowed=True)
 
     def decode_options(self) -> dict[str, Any]:
         return {
@@ -495,15 +506,15 @@ class MotionSegTask(Task):
         # softmax over two classes: p_moving > t  <=>  l_moving - l_static > ln(t / (1 - t)).
         # At 0.5 that is argmax's decision (ties go to static, the first index) without argmax's
         # strided reduction over a 2-long axis (24 ms vs 0.3 ms at 480 x 320 on one core)
-        margin = math.log(self.threshold / (1.0 - self.threshold))
-        if margin == 0.0:
+        seeded = self.seed_threshold > self.threshold  # at or below it: every region a seed
+        margin = _logit(self.threshold)
+        if margin == 0.0 and not seeded:
             moving = logits[:, MOVING] > logits[:, STATIC]
         else:
-            moving = (logits[:, MOVING].float() - logits[:, STATIC].float()) > margin
-        if self.seed_threshold > self.threshold:  # at or below it every region is its own seed
-            seed_margin = math.log(self.seed_threshold / (1.0 - self.seed_threshold))
-            seeds = (logits[:, MOVING].float() - logits[:, STATIC].float()) > seed_margin
-            moving = grow_from_seeds(seeds, moving)
+            diff = logits[:, MOVING].float() - logits[:, STATIC].float()  # (B, H, W)
+            moving = diff > margin
+            if seeded:
+                moving = grow_from_seeds(diff > _logit(self.seed_threshold), moving)
         return {"moving": moving, "prob": logits.float().softmax(dim=1)[:, MOVING]}
 
     def merge_mirrored(

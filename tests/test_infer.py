@@ -168,13 +168,14 @@ def test_infer_cli_decode_option_moves_the_operating_point(
     seq_dir = tiny_root / "sequences" / "01"
     batch = _batch_predictions(tiny_datamodule(tiny_root), ckpt)
     diff = [(b["logits"][1] - b["logits"][0]).astype(np.float64) for b in batch]
-    t = float(np.quantile(1.0 / (1.0 + np.exp(-np.concatenate([d.ravel() for d in diff]))), 0.9))
+    probs = 1.0 / (1.0 + np.exp(-np.concatenate([d.ravel() for d in diff])))
+    t = float(np.quantile(probs, 0.9))
     assert abs(t - 0.5) > 1e-3
     args = ["--ckpt", str(ckpt), "--sequence", str(seq_dir), "--out", str(tmp_path / "a")]
     plain = ["--decode", f"motion.threshold={t!r}", "--decode", "motion.seed_threshold=0"]
     assert main([*args, *plain]) == 0
     # seeds at the 99th percentile: some regions above t hold one, some do not
-    s = float(np.quantile(1.0 / (1.0 + np.exp(-np.concatenate([d.ravel() for d in diff]))), 0.99))
+    s = float(np.quantile(probs, 0.99))
     hysteresis = ["--decode", f"motion.threshold={t!r}", "--decode", f"motion.seed_threshold={s!r}"]
     out_b = ["--out", str(tmp_path / "b")]
     assert main([*args[:-2], *out_b, *hysteresis]) == 0

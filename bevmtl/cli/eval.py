@@ -165,10 +165,8 @@ class SweepPlan:
     def __init__(self, entries: Sequence[tuple[str, str, list[Any]]], model: Any) -> None:
         tasks = dict(model.named_tasks())
         self.entries = list(entries)
-        param = next(model.parameters(), None)
-        device = param.device if param is not None else torch.device("cpu")
         self.metrics = {  # where the model is, as Task.metrics puts its own
-            (name, option, i): tasks[name].metric_set().to(device)
+            (name, option, i): tasks[name].metric_set().to(model.device)
             for name, option, values in self.entries
             for i in range(len(values))
         }

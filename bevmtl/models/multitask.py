@@ -67,6 +67,12 @@ class MultiTaskModel(nn.Module):
         #: setting, not part of the ``state_dict``).
         self.test_time_augmentation = "none"
 
+    @property
+    def device(self) -> torch.device:
+        """Where the parameters are (the CPU for a model without any)."""
+        param = next(self.parameters(), None)
+        return param.device if param is not None else torch.device("cpu")
+
     def named_tasks(self) -> Iterator[tuple[str, Task]]:
         """``(name, task)`` pairs, typed by the task contract."""
         for name, task in self.tasks.items():
