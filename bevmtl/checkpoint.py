@@ -57,6 +57,7 @@ __all__ = [
     "check_data",
     "check_state_dict",
     "check_targets",
+    "checkpoint_paths",
     "grid_from_config",
     "is_url",
     "load_model",
@@ -275,15 +276,27 @@ def check_state_dict(
         )
 
 
-def load_model(
-    path: str | os.PathLike[str], trusted: Iterable[str] = ()
-) -> tuple[MultiTaskModel, dict[str, Any]]:
-    """``(MultiTaskModel in eval mode, its stored run config)`` rebuilt from a checkpoint.
+#: What ``load_model`` takes: one checkpoint path, or several (an ensemble).
+CheckpointPaths = str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
 
-    Only allow-listed targets are built (module docstring); ``trusted`` adds the operator's.
-    Raises ``CheckpointError`` (one line) for every way the file can be wrong, a model that
-    is not a ``MultiTaskModel`` included.
-    """
+
+def checkpoint_paths(value: Any) -> list[str]:
+    """``value`` (one path, or a list of them: a Hydra ``ckpt_path=[a.ckpt,b.ckpt]``) as a list
+    of path strings; ``CheckpointError`` for an empty list or an entry that is no path."""
+    if isinstance(value, (str, os.PathLike)):
+        return [os.fspath(value)]
+    if isinstance(value, Sequence) or type(value).__name__ == "ListConfig":
+        items = list(value)
+        bad = [x for x in items if not isinstance(x, (str, os.PathLike))]
+        if not items or bad:
+            raise CheckpointError(
+                f"ckpt_path={items}: expected a checkpoint path or a non-empty list of them"
+            )
+        return [os.fspath(x) for x in items]
+    raise CheckpointError(f"ckpt_path={value!r}: expected a checkpoint path or a list of them")
+
+
+def _load_one(path: str, trusted: Iterable[str]) -> tuple[MultiTaskModel, dict[str, Any]]:
     from bevmtl.models.multitask import MultiTaskModel
 
     where = f"ckpt_path={path}"
@@ -298,8 +311,52 @@ def load_model(
     return model.eval(), config
 
 
+def load_model(
+    path: CheckpointPaths, trusted: Iterable[str] = ()
+) -> tuple[MultiTaskModel, dict[str, Any]]:
+    """``(MultiTaskModel in eval mode, its stored run config)`` rebuilt from a checkpoint.
+
+    Only allow-listed targets are built (module docstring); ``trusted`` adds the operator's.
+    Raises ``CheckpointError`` (one line) for every way the file can be wrong, a model that
+    is not a ``MultiTaskModel`` included.
+
+    Several paths build a ``bevmtl.models.ensemble.ModelEnsemble`` of their models (each file
+    checked as one is). They must have been trained on the same data contract (grid,
+    channels, T, label rule: ``TRAINED_DATA_KEYS``) and have the same tasks; the config
+    returned is the first one's, with ``"ensemble"``: the paths in order. Its decode options
+    (threshold ...) are the first checkpoint's, set on every member.
+    """
+    paths = checkpoint_paths(path)
+    trusted = tuple(trusted)
+    if len(paths) == 1:
+        return _load_one(paths[0], trusted)
+    from bevmtl.models.ensemble import ModelEnsemble
+
+    loaded = [_load_one(p, trusted) for p in paths]
+    first_data = loaded[0][1].get("data") or {}
+    for p, (_, config) in zip(paths[1:], loaded[1:], strict=True):
+        data = config.get("data") or {}
+        for key in TRAINED_DATA_KEYS:
+            if data.get(key) != first_data.get(key):
+                raise CheckpointError(
+                    f"ckpt_path={p}: trained with data.{key}={data.get(key)}, but "
+                    f"{paths[0]} with {first_data.get(key)}: an ensemble's members must "
+                    "see the same input"
+                )
+    members = [model for model, _ in loaded]
+    options = {name: task.decode_options() for name, task in members[0].named_tasks()}
+    try:
+        ensemble = ModelEnsemble(members)
+    except ValueError as err:
+        raise CheckpointError(f"ckpt_path={paths}: {err}") from err
+    ensemble.set_decode_options(options)
+    config = dict(loaded[0][1])
+    config["ensemble"] = list(paths)
+    return ensemble.eval(), config
+
+
 def load_with_data(
-    path: str | os.PathLike[str], data_cfg: Any, trusted: Iterable[str] = ()
+    path: CheckpointPaths, data_cfg: Any, trusted: Iterable[str] = ()
 ) -> tuple[MultiTaskModel, dict[str, Any], Any]:
     """``(model, stored config, data module)`` for a tool that runs a checkpoint on data.
 

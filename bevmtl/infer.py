@@ -196,7 +196,7 @@ class StreamingPredictor:
     @classmethod
     def from_checkpoint(
         cls,
-        ckpt_path: str | os.PathLike[str],
+        ckpt_path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
         device: str = "cpu",
         threads: int | None = None,
         half: bool = False,
@@ -206,13 +206,14 @@ class StreamingPredictor:
         """A PyTorch predictor from a bevmtl checkpoint; grid, channels, label rule and T come
         from the config stored in it. Only allow-listed targets are built (``bevmtl.checkpoint``;
         ``trusted_targets`` adds the caller's); raises ``CheckpointError`` for a foreign,
-        untrusted or broken file. ``tta``: test-time augmentation
-        (``MultiTaskModel.set_test_time_augmentation``: ``none`` or ``mirror``; ``ConfigError``
-        where the model cannot)."""
+        untrusted or broken file. Several paths run their models as one ensemble
+        (``bevmtl.models.ensemble``; ``load_model`` checks that they agree). ``tta``: test-time
+        augmentation (``MultiTaskModel.set_test_time_augmentation``: ``none`` or ``mirror``;
+        ``ConfigError`` where the model cannot)."""
         from bevmtl.checkpoint import apply_test_time_augmentation, grid_from_config, load_model
 
         where = f"ckpt_path={ckpt_path}"
-        model, cfg = load_model(Path(ckpt_path), trusted=trusted_targets)
+        model, cfg = load_model(ckpt_path, trusted=trusted_targets)
         data = cfg.get("data", {})
         grid = grid_from_config(cfg, where)
         kwargs = {k: data[k] for k in ("channels", "label_rule") if k in data}

@@ -11,6 +11,7 @@ defaults:
 
 task_name: eval
 deterministic: false   # read by the trainer config
+# a checkpoint, or a list of them: one ensemble averaging their outputs ('ckpt_path=[a,b,c]')
 ckpt_path: ???
 # extra _target_ names the checkpoint's stored model config may build, beyond bevmtl's own
 # layers and installed plugins' declared ones (bevmtl.checkpoint): only for files you trust

@@ -47,7 +47,7 @@ Deployment and pictures use one decoding path, the torch-only ``decode``:
 from __future__ import annotations
 
 import abc
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -180,20 +180,33 @@ def log_sigmoid(x: Tensor) -> Tensor:
     return torch.clamp(x, max=0.0) - torch.log(1.0 + torch.exp(-x.abs()))
 
 
-def mean_softmax_logits(a: Tensor, b: Tensor, dim: int = 1) -> Tensor:
-    """Logits whose softmax over ``dim`` is the mean of ``a``'s and ``b``'s (same shape): the
-    log of the averaged class probabilities, up to a constant (``log 2``) that softmax and
-    logit differences ignore, from the log-softmaxes (``log_add_exp``), so no probability
-    underflows to ``log 0``; for ``Task.merge_mirrored`` of class-logit maps."""
-    return log_add_exp(a.float().log_softmax(dim), b.float().log_softmax(dim))
+def _log_mean_exp(logs: Sequence[Tensor]) -> Tensor:
+    """``log(sum_i exp(l_i))`` elementwise over equal-shape tensors, folded pairwise with
+    ``log_add_exp`` (float16-safe); ``log N`` above the log of the mean, a constant that
+    softmax and logit differences ignore."""
+    if not logs:
+        raise ValueError("no views to merge")
+    out = logs[0]
+    for other in logs[1:]:
+        out = log_add_exp(out, other)
+    return out
 
 
-def mean_sigmoid_logits(a: Tensor, b: Tensor) -> Tensor:
-    """Logits whose sigmoid is the mean of ``sigmoid(a)`` and ``sigmoid(b)`` (same shape):
-    ``log(mean p) - log(mean (1 - p))``, each from log-sigmoids, so a sure cell stays finite."""
-    a, b = a.float(), b.float()
-    present = log_add_exp(log_sigmoid(a), log_sigmoid(b))
-    absent = log_add_exp(log_sigmoid(-a), log_sigmoid(-b))
+def mean_softmax_logits(*logits: Tensor, dim: int = 1) -> Tensor:
+    """Logits whose softmax over ``dim`` is the mean of the views' (``logits``: one or more
+    tensors of one shape): the log of the averaged class probabilities, up to a constant
+    (``log N``) that softmax and logit differences ignore, from the log-softmaxes
+    (``log_add_exp``), so no probability underflows to ``log 0``; for ``Task.merge_views`` and
+    ``Task.merge_mirrored`` of class-logit maps."""
+    return _log_mean_exp([x.float().log_softmax(dim) for x in logits])
+
+
+def mean_sigmoid_logits(*logits: Tensor) -> Tensor:
+    """Logits whose sigmoid is the mean of the views' sigmoids (one or more tensors of one
+    shape): ``log(mean p) - log(mean (1 - p))``, each from log-sigmoids, so a sure cell stays
+    finite."""
+    present = _log_mean_exp([log_sigmoid(x.float()) for x in logits])
+    absent = _log_mean_exp([log_sigmoid(-x.float()) for x in logits])
     return present - absent
 
 
@@ -439,6 +452,30 @@ class Task(nn.Module, abc.ABC):
         raise NotImplementedError(
             f"{type(self).__name__} has no test-time mirror rule (Task.merge_mirrored)"
         )
+
+    def merge_views(self, views: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
+        """Raw outputs that average several views of the same windows (the members of a
+        ``bevmtl.models.ensemble.ModelEnsemble``; ``merge_mirrored`` once it has mapped the
+        mirror's values back).
+
+        Args:
+            views: two or more raw-output dicts of this task ``{key: (B, ., H', W')}`` with the
+                same keys and shapes, cell ``(r, c)`` and every value meaning the same in all.
+
+        Returns raw outputs of the first view's keys (in its order) and shapes that ``decode``,
+        ``loss`` and the metrics read as they read ``forward``'s. Torch only and traceable (it
+        runs in an exported graph). The default raises ``NotImplementedError``: a task has no
+        view rule unless it states one.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} has no rule for merging views (Task.merge_views)"
+        )
+
+    @classmethod
+    def ensembles(cls) -> bool:
+        """Whether this task states a view rule (overrides ``merge_views``): whether it can be
+        part of a ``ModelEnsemble``."""
+        return cls.merge_views is not Task.merge_views
 
     @classmethod
     def mirrors(cls) -> bool:

@@ -425,37 +425,41 @@ class KeypointDetectionTask(Task):
     def merge_mirrored(
         self, outputs: Mapping[str, Tensor], mirrored: Mapping[str, Tensor]
     ) -> dict[str, Tensor]:
-        """The two views averaged, the mirror's values mapped back first.
+        """The mirror's values mapped back, then ``merge_views`` of the two.
 
         Mirroring across the grid's centre line puts a centre at sub-cell lateral offset ``o``
         (cells, ``[0, 1)``) of reversed column ``W - 1 - c`` at ``1 - o`` of column ``c``, and
         turns a heading ``yaw`` into ``-yaw``: yaw bin ``i`` into bin ``N_b - 1 - i`` with
-        residual ``-r`` (``bin_to_yaw``: ``-pi + (i + 0.5 + r) * 2 pi / N_b``). Heatmaps and
-        yaw bins average as probabilities (sigmoid, softmax; returned as logits). A regression
-        is trained only where its view saw a centre (offsets, height, size), and a residual
-        only in the bin it chose, so each view's value is weighted by its centre probability
-        (the largest over classes), times its bin probability for the residuals: a view that
-        sees nothing there adds nothing.
-        The keys keep ``outputs``' order (an export's outputs are bound in that order).
+        residual ``-r`` (``bin_to_yaw``: ``-pi + (i + 0.5 + r) * 2 pi / N_b``).
         """
         m = dict(mirrored)
         offset = m["offset"]
         m["offset"] = torch.cat([offset[:, :1], 1.0 - offset[:, 1:]], dim=1)
         m["yaw_bin"] = m["yaw_bin"].flip(1)
         m["yaw_res"] = -m["yaw_res"].flip(1)
+        return self.merge_views([outputs, m])
 
-        def weighted(key: str, wa: Tensor, wb: Tensor) -> Tensor:
-            return (wa * outputs[key].float() + wb * m[key].float()) / (wa + wb).clamp_min(1e-6)
+    def merge_views(self, views: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
+        """The views averaged. Heatmaps and yaw bins average as probabilities (sigmoid,
+        softmax; returned as logits). A regression is trained only where its view saw a centre
+        (offsets, height, size), and a residual only in the bin it chose, so each view's value
+        is weighted by its centre probability (the largest over classes), times its bin
+        probability for the residuals: a view that sees nothing there adds nothing. The keys
+        keep the first view's order (an export's outputs are bound in that order)."""
+        centres = [v["heatmap"].float().sigmoid().amax(dim=1, keepdim=True) for v in views]
+        bins = [
+            c * v["yaw_bin"].float().softmax(dim=1) for c, v in zip(centres, views, strict=True)
+        ]
 
-        centre_a = outputs["heatmap"].float().sigmoid().amax(dim=1, keepdim=True)
-        centre_b = m["heatmap"].float().sigmoid().amax(dim=1, keepdim=True)
-        bin_a = outputs["yaw_bin"].float().softmax(dim=1)
-        bin_b = m["yaw_bin"].float().softmax(dim=1)
-        merged = {key: weighted(key, centre_a, centre_b) for key in ("offset", "z", "size")}
-        merged["yaw_res"] = weighted("yaw_res", centre_a * bin_a, centre_b * bin_b)
-        merged["heatmap"] = mean_sigmoid_logits(outputs["heatmap"], m["heatmap"])
-        merged["yaw_bin"] = mean_softmax_logits(outputs["yaw_bin"], m["yaw_bin"])
-        return {key: merged[key] for key in outputs}
+        def weighted(key: str, weights: Sequence[Tensor]) -> Tensor:
+            total = sum(w * v[key].float() for w, v in zip(weights, views, strict=True))
+            return total / sum(weights).clamp_min(1e-6)  # type: ignore[union-attr]
+
+        merged = {key: weighted(key, centres) for key in ("offset", "z", "size")}
+        merged["yaw_res"] = weighted("yaw_res", bins)
+        merged["heatmap"] = mean_sigmoid_logits(*(v["heatmap"] for v in views))
+        merged["yaw_bin"] = mean_softmax_logits(*(v["yaw_bin"] for v in views))
+        return {key: merged[key] for key in views[0]}
 
     def export_info(self) -> dict[str, Any]:
         return {

@@ -520,9 +520,14 @@ class MotionSegTask(Task):
     def merge_mirrored(
         self, outputs: Mapping[str, Tensor], mirrored: Mapping[str, Tensor]
     ) -> dict[str, Tensor]:
-        """``{"logits": (B, 2, H, W)}`` whose softmax is the mean of the two views' moving and
-        static probabilities (motion is a per-cell class: the mirror leaves its values alone)."""
-        return {"logits": mean_softmax_logits(outputs["logits"], mirrored["logits"])}
+        """``merge_views`` of the two (motion is a per-cell class: the mirror leaves its values
+        alone)."""
+        return self.merge_views([outputs, mirrored])
+
+    def merge_views(self, views: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
+        """``{"logits": (B, 2, H, W)}`` whose softmax is the mean of the views' moving and
+        static probabilities."""
+        return {"logits": mean_softmax_logits(*(v["logits"] for v in views))}
 
     def set_class_frequencies(self, freqs: Sequence[float]) -> None:
         """Pass ``[f_static, f_moving]`` to every loss that derives weights from frequencies."""

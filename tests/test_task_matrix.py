@@ -275,3 +275,42 @@ def test_mirrored_test_time_augmentation_for_every_task(
     with pytest.raises(SystemExit) as exit_info:
         infer_main(["--export", str(export_dir), "--sequence", str(seq.path), "--tta", "mirror"])
     assert exit_info.value.code == 2
+
+
+@pytest.mark.slow
+def test_an_ensemble_of_every_task(trained: dict[str, Any], tmp_path: Path) -> None:
+    """Two checkpoints of every task set run as one model (``load_model`` of a list): each
+    task's class probabilities are the mean of the two models', every task decodes the merged
+    outputs, and an ensemble of a checkpoint with itself answers as that checkpoint."""
+    import torch
+
+    from bevmtl.checkpoint import load_model
+
+    ckpt = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)
+    gen = torch.Generator().manual_seed(1)
+    for value in ckpt["state_dict"].values():
+        if value.is_floating_point() and value.ndim == 4:  # another model of the same config
+            value.mul_(1.0 + 0.5 * torch.randn(value.shape, generator=gen))
+    other = tmp_path / "other.ckpt"
+    torch.save(ckpt, other)
+    alone, _ = load_model(trained["ckpt"])
+    second, _ = load_model(other)
+    pair, _ = load_model([trained["ckpt"], other])
+    same, _ = load_model([trained["ckpt"], trained["ckpt"]])
+    bev = torch.rand(1, 3, 3, 64, 64)
+    with torch.no_grad():
+        a, b = alone({"bev": bev}), second({"bev": bev})
+        merged, twice = pair({"bev": bev}), same({"bev": bev})
+    for task in trained["tasks"]:
+        for key, value in a[task].items():
+            own, doubled = value, twice[task][key]
+            if key in ("logits", "yaw_bin"):  # class logits: up to a constant per cell
+                own, doubled = own.log_softmax(1), doubled.log_softmax(1)
+            torch.testing.assert_close(doubled, own, atol=1e-5, rtol=1e-5, msg=key)
+            if key in ("logits", "yaw_bin"):  # class probabilities: the mean of both
+                mean = (value.softmax(1) + b[task][key].softmax(1)) / 2
+                torch.testing.assert_close(merged[task][key].softmax(1), mean, msg=key)
+            if key == "heatmap":
+                mean = (value.sigmoid() + b[task][key].sigmoid()) / 2
+                torch.testing.assert_close(merged[task][key].sigmoid(), mean, msg=key)
+        assert pair.tasks[task].decode(merged[task])  # the first model's task decodes them

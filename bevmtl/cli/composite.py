@@ -6,6 +6,7 @@ Example::
     bevmtl-eval ckpt_path=X.ckpt data=real_composite split=val predictions_dir=preds
     bevmtl-composite score data/real_composite preds
     bevmtl-composite runs data/real_composite multirun/ablation/2026-12-17_10-00-00
+    bevmtl-composite runs data/real_composite outputs/s0 outputs/s1 outputs/s2 --ensemble out
 
 ``build`` writes ``ROOT/sequences/NN`` (00 .. N-1 with walking persons and parked cars, N .. 2N-1
 the same scans without persons) and ``ROOT/composite.json`` from the real scans under ``--shared``
@@ -18,7 +19,8 @@ run folder's best checkpoint (``checkpoints/best*.ckpt``) predicts the composite
 ``RUN/real_composite.json`` (``REAL_METRICS``), which ``bevmtl-report`` adds to the run's
 metrics, so a sweep's table and its ``--aggregate seed`` means carry the real-scan figures. A
 sweep folder (numbered run folders) stands for its runs; a run without a best checkpoint (it
-failed) is listed and skipped.
+failed) is listed and skipped. ``runs --ensemble OUT`` scores one ensemble of all the runs'
+best checkpoints instead (``bevmtl.models.ensemble``), into ``OUT``.
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ __all__ = [
     "format_scores",
     "main",
     "real_metrics",
+    "score_ensemble",
     "score_runs",
 ]
 
@@ -109,6 +112,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="TASK.OPTION=VALUE",
         help="score at another operating point (repeatable; bevmtl-eval +decode.TASK.OPTION=), "
         "e.g. TASK.threshold=0.9; recorded in RUN/" + REAL_METRICS,
+    )
+    r.add_argument(
+        "--ensemble",
+        metavar="OUT",
+        type=Path,
+        default=None,
+        help="score one ensemble of all the runs' best checkpoints instead (their outputs "
+        f"averaged); predictions and {REAL_METRICS} go to OUT",
     )
     return p
 
@@ -175,7 +186,7 @@ def format_scores(root: str | os.PathLike[str], scores: Mapping[str, CompositeSc
 
 
 def evaluate_on_composite(
-    ckpt: str | os.PathLike[str],
+    ckpt: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
     root: str | os.PathLike[str],
     out: str | os.PathLike[str],
     overrides: Sequence[str] = (),
@@ -186,17 +197,19 @@ def evaluate_on_composite(
     positives counted inside the checkpoint's own BEV grid; per sequence, as ``score_predictions``.
     ``overrides``: more ``bevmtl-eval`` overrides (``tta=mirror``, ``+decode.<task>.<option>=``);
     ``decode``: task -> decode option -> value, set on the config as it is (no Hydra parsing of
-    the values), then cast by each task's ``set_decode_options``.
+    the values), then cast by each task's ``set_decode_options``. Several checkpoints predict
+    as one ensemble (``bevmtl.models.ensemble``).
     """
     from omegaconf import open_dict
 
-    from bevmtl.checkpoint import task_options
+    from bevmtl.checkpoint import checkpoint_paths, task_options
     from bevmtl.cli.eval import evaluate
 
+    paths = checkpoint_paths(ckpt)
     cfg = compose_config(
         "eval",
         [
-            f"ckpt_path={ckpt}",
+            f"ckpt_path={paths[0]}",
             "data=real_composite",
             f"data.root={root}",
             f"paths.output_dir={out}",
@@ -204,8 +217,10 @@ def evaluate_on_composite(
             *overrides,
         ],
     )
-    if decode:
-        with open_dict(cfg):
+    with open_dict(cfg):
+        if len(paths) > 1:  # set here, not parsed from an override: paths may hold commas
+            cfg.ckpt_path = paths
+        if decode:
             cfg.decode = task_options(decode, "--decode")
     holder: dict[str, Any] = {}
     evaluate(cfg, keep=holder)  # its data module carries the checkpoint's grid
@@ -268,6 +283,44 @@ def _run_folders(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
             )
         runs.extend(jobs)
     return runs
+
+
+def score_ensemble(
+    root: str | os.PathLike[str],
+    runs: Sequence[str | os.PathLike[str]],
+    out: str | os.PathLike[str],
+    tta: str = "none",
+    decode: Mapping[str, Mapping[str, Any]] | None = None,
+) -> dict[str, float]:
+    """Predict and score the composite at ``root`` with one ensemble of every run's best
+    checkpoint (``bevmtl.models.ensemble``; the first run's decode options, unless
+    ``decode``); predictions under ``out/real_composite``, the ``real_metrics`` with the
+    checkpoints and settings in ``out/real_composite.json``. ``BEVMTLError`` for a run without
+    a best checkpoint or fewer than two runs."""
+    from bevmtl.checkpoint import task_options
+
+    read_composite_info(root)
+    decode = task_options(decode, "--decode")
+    ckpts = []
+    for run in _run_folders(runs):
+        ckpt = _best_checkpoint(run)
+        if ckpt is None:
+            raise BEVMTLError(f"{run}: no best checkpoint for the ensemble")
+        ckpts.append(ckpt)
+    if len(ckpts) < 2:
+        raise BEVMTLError(f"--ensemble needs at least two runs, got {len(ckpts)}")
+    target = Path(out)
+    scores = evaluate_on_composite(ckpts, root, target / "real_composite", [f"tta={tta}"], decode)
+    metrics = real_metrics(root, scores)
+    record = {
+        **metrics,
+        "checkpoints": [str(c) for c in ckpts],
+        "composite": str(root),
+        "tta": tta,
+        "decode": decode,
+    }
+    atomic_write_text(target / REAL_METRICS, json.dumps(record, indent=2) + "\n")
+    return metrics
 
 
 def score_runs(
@@ -347,7 +400,17 @@ def main(argv: list[str] | None = None) -> int:
         decode = parse_decode_options(args.decode, parser.error)  # before the table starts
         print("| run | moving IoU | moving recall | FP/scan in grid | FP/scan, no persons |")
         print("|---|---|---|---|---|")
-        for run, m in score_runs(args.root, args.runs, args.tta, decode):
+        scored: list[tuple[Path, dict[str, float] | str]]
+        if args.ensemble is not None:
+            scored = [
+                (
+                    args.ensemble,
+                    score_ensemble(args.root, args.runs, args.ensemble, args.tta, decode),
+                )
+            ]
+        else:
+            scored = score_runs(args.root, args.runs, args.tta, decode)
+        for run, m in scored:
             if isinstance(m, str):
                 print(f"| {run} | skipped: {m} | | | |", flush=True)
                 continue
@@ -356,7 +419,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"{_fmt(m['real/fp_per_scan'], 1)} | {_fmt(m['real/static_fp_per_scan'], 1)} |",
                 flush=True,
             )
-        print(f"wrote {REAL_METRICS} into each scored run folder")
+        where = args.ensemble if args.ensemble is not None else "each scored run folder"
+        print(f"wrote {REAL_METRICS} into {where}")
     else:
         grid = score_grid(args.ckpt, args.grid)
         x, y = grid.x_range, grid.y_range

@@ -2,14 +2,18 @@
 
     bevmtl-eval ckpt_path=outputs/train/<run>/checkpoints/last.ckpt
     bevmtl-eval ckpt_path=... data=semantickitti data.root=/data/semantickitti split=val
+    bevmtl-eval 'ckpt_path=[run0/best.ckpt,run1/best.ckpt,run2/best.ckpt]'   # one ensemble
 
 The model is rebuilt from the config stored in the checkpoint (``hparams["config"]``; the
 checkpoint loads with ``torch.load(weights_only=True)`` and only allow-listed targets are built,
 ``bevmtl.checkpoint``); the grid, channels, T and label rule are the checkpoint's too, so only
-``data``/``data.root`` and ``split`` are chosen here. Every task writes its predictions under
-``<predictions_dir>/sequences/NN/`` (``Task.write_predictions``; for motion segmentation
-``predictions/NNNNNN.label``, 9 static / 251 moving per point of the ``.bin``, the layout
-semantic-kitti-api's ``evaluate_mos.py`` reads).
+``data``/``data.root`` and ``split`` are chosen here. A list of checkpoints is scored as one
+ensemble (``bevmtl.models.ensemble``: each task averages the models' outputs; the first
+checkpoint's decode options), for models trained on the same grid, channels and frames.
+Every task writes its predictions under ``<predictions_dir>/sequences/NN/``
+(``Task.write_predictions``; for motion segmentation ``predictions/NNNNNN.label``, 9 static /
+251 moving per point of the ``.bin``, the layout semantic-kitti-api's ``evaluate_mos.py``
+reads).
 The metrics table is printed and saved as ``metrics.json`` and ``metrics.md``; ``plots/`` gets the
 moving IoU per sequence and per frame, the confusion matrix and ``per_frame.csv``
 (``bevmtl.report``).
@@ -218,15 +222,15 @@ class SweepPlan:
             if targets is None:
                 continue
             before = task.decode_options()[option]
-            try:
+            try:  # set through the model: an ensemble's members all take a forward option
                 for i, value in enumerate(values):
-                    task.set_decode_options({option: value})
+                    model.set_decode_options({name: {option: value}})
                     out = outputs[name]
                     if option in task.forward_decode_options() and value != before:
                         out = model(batch)[name]
                     task.update(self.metrics[(name, option, i)], out, targets)
             finally:
-                task.set_decode_options({option: before})
+                model.set_decode_options({name: {option: before}})
 
     def summarize(self, model: Any) -> list[dict[str, Any]]:
         """``[{"task", "option", "value", "metrics": {name: float}}]`` in the plan's order."""

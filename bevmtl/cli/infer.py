@@ -3,6 +3,7 @@
     bevmtl-infer --export outputs/export --sequence data/synthetic/sequences/16 --out preds
     bevmtl-infer --export outputs/export --precision int8_cpu --threads 2 --sequence ... --out ...
     bevmtl-infer --ckpt outputs/main/checkpoints/last.ckpt --sequence ... --out preds  # PyTorch
+    bevmtl-infer --ckpt run0/best.ckpt run1/best.ckpt run2/best.ckpt --sequence ... --out preds
     bevmtl-infer --export outputs/export --backend tensorrt --precision fp16 --sequence ...
 
 Scans are fed one at a time, in file order, with their poses (``poses.txt`` + ``calib.txt``), to
@@ -35,6 +36,10 @@ false``) and when it ends or stops: scans done, skipped (file, reason), the fail
 ``completed`` (also when a setup check fails: the run is then recorded as not complete).
 ``<out>/sequences/<seq>/infer.complete`` is written only when every scan was processed
 (``completed: true``; skipped scans are listed), and removed when a run starts.
+
+Several ``--ckpt`` files run as one ensemble (``bevmtl.models.ensemble.ModelEnsemble``: every
+task averages the models' outputs, the motion task their probabilities; the first file's decode
+options apply), for models trained on the same grid, channels and frames.
 
 ``--trust-target NAME`` (repeatable, with ``--ckpt``) lets ``bevmtl.checkpoint`` build one more
 ``_target_`` from the checkpoint than its allow-list (``trusted_targets``).
@@ -171,14 +176,20 @@ def _segmenter(args: argparse.Namespace) -> tuple[Any, str]:
         tta=args.tta,
     )
     mirrored = ", mirrored test-time augmentation" if args.tta == "mirror" else ""
-    return seg, f"PyTorch on {args.device}{mirrored}"
+    members = f", an ensemble of {len(args.ckpt)}" if len(args.ckpt) > 1 else ""
+    return seg, f"PyTorch on {args.device}{members}{mirrored}"
 
 
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="bevmtl-infer", description=__doc__.split("\n\n")[0])
     src = ap.add_mutually_exclusive_group(required=True)
     src.add_argument("--export", type=Path, help="export folder (manifest.json + ONNX/plans)")
-    src.add_argument("--ckpt", type=Path, help="bevmtl checkpoint (runs PyTorch)")
+    src.add_argument(
+        "--ckpt",
+        type=Path,
+        nargs="+",
+        help="bevmtl checkpoint (runs PyTorch); several: one ensemble that averages them",
+    )
     ap.add_argument(
         "--trust-target",
         action="append",
@@ -241,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         summary = _Summary(
             args.sequence,
             args.out,
-            model=str(args.export or args.ckpt),
+            model=str(args.export) if args.export else ", ".join(map(str, args.ckpt)),
             poses="odometry (KISS-ICP)" if args.poses == "odometry" else args.poses_file,
             on_error=args.on_error,
             history_after_skip="kept",

@@ -77,10 +77,10 @@ def _pictures(model: Any, dataset: Any, out: Path, count: int) -> list[Path]:
     return written
 
 
-def _real_composite(ckpt: str, out: Path, root: Path) -> str:
-    """Evaluate ``ckpt`` on the real-scan composite at ``root`` (predictions under
-    ``out/real_composite``) and return the score table: moving point IoU and false positives
-    per scan inside the checkpoint's grid."""
+def _real_composite(ckpt: str | list[str], out: Path, root: Path) -> str:
+    """Evaluate ``ckpt`` (or an ensemble of several) on the real-scan composite at ``root``
+    (predictions under ``out/real_composite``) and return the score table: moving point IoU and
+    false positives per scan inside the checkpoint's grid."""
     from bevmtl.cli.composite import evaluate_on_composite, format_scores
 
     scores = evaluate_on_composite(ckpt, root, out / "real_composite")
@@ -88,45 +88,79 @@ def _real_composite(ckpt: str, out: Path, root: Path) -> str:
 
 
 def run(
-    out: Path, overrides: list[str], pictures: int = 3, composite: Path | None = None
+    out: Path,
+    overrides: list[str],
+    pictures: int = 3,
+    composite: Path | None = None,
+    seeds: list[int] | None = None,
 ) -> dict[str, Any]:
     """Train, evaluate and draw (and score on the real-scan composite at ``composite``, when
-    given); returns the evaluation metrics and the paths written."""
+    given); returns the evaluation metrics and the paths written.
+
+    ``seeds`` (two or more): train one model per seed (``out/seed_<s>``, each a whole training
+    run) and evaluate, draw and score their ensemble (``bevmtl.models.ensemble``) in ``out``.
+    """
+    from omegaconf import open_dict
+
     from bevmtl.cli.eval import evaluate
     from bevmtl.cli.train import train
 
     t0 = time.perf_counter()
-    train_cfg = compose_config(
-        "train", ["experiment=quickstart", f"paths.output_dir={out}", *overrides]
+    runs = (
+        [(out, overrides)]
+        if not seeds
+        else [(out / f"seed_{s}", [*overrides, f"seed={s}"]) for s in seeds]
     )
-    fit = train(train_cfg)
+    best: list[str] = []
+    for folder, run_overrides in runs:
+        train_cfg = compose_config(
+            "train", ["experiment=quickstart", f"paths.output_dir={folder}", *run_overrides]
+        )
+        fit = train(train_cfg)
+        if not fit.get("best_model_path"):
+            raise RuntimeError(f"training wrote no checkpoint in {folder}")
+        best.append(str(fit["best_model_path"]))
     t_train = time.perf_counter() - t0
-    best = fit.get("best_model_path")
-    if not best:
-        raise RuntimeError("training wrote no checkpoint")
+    ckpt: str | list[str] = best[0] if len(best) == 1 else best
     data_overrides = [o for o in overrides if o.split("=")[0].lstrip("+~").startswith(DATA_KEYS)]
     eval_cfg = compose_config(  # the grid, channels and T come from the checkpoint
         "eval",
         [
-            f"ckpt_path={best}",
+            f"ckpt_path={best[0]}",
             f"paths.output_dir={out}",
             "split=" + str(train_cfg.data.val_split),
             *data_overrides,
         ],
     )
+    if len(best) > 1:
+        with open_dict(eval_cfg):
+            eval_cfg.ckpt_path = best  # an ensemble (set here: paths may hold commas)
     holder: dict[str, Any] = {}
     metrics = evaluate(eval_cfg, keep=holder)
     dataset = holder["datamodule"].datasets["test"]
     images = _pictures(holder["module"].model, dataset, out, pictures) if pictures else []
-    real = _real_composite(best, out, composite) if composite is not None else None
+    real = _real_composite(ckpt, out, composite) if composite is not None else None
     return {
         "real_composite": real,
         "metrics": metrics,
         "train_seconds": t_train,
         "total_seconds": time.perf_counter() - t0,
-        "checkpoint": best,
+        "checkpoint": ", ".join(best),
         "pictures": [str(p) for p in images],
     }
+
+
+def _seeds(text: str | None) -> list[int] | None:
+    """``--seeds 0,1,2`` as integers (None: one run with the config's seed)."""
+    if text is None:
+        return None
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected integers like 0,1,2, got {text!r}") from None
+    if len(seeds) < 2 or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"expected two or more distinct seeds, got {text!r}")
+    return seeds
 
 
 @cli_errors("bevmtl-preview")
@@ -140,15 +174,26 @@ def main(argv: list[str] | None = None) -> int:
         default=Path("data/real_composite"),
         help="score on this real-scan composite too, where it exists (bevmtl-composite build)",
     )
+    ap.add_argument(
+        "--seeds",
+        type=_seeds,
+        default=None,
+        metavar="S,S,...",
+        help="train one model per seed (OUT/seed_S) and evaluate their ensemble in OUT "
+        "(each seed costs one training)",
+    )
     ap.add_argument("overrides", nargs="*", help="Hydra overrides for training")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     register_resolvers()
     composite = args.real_composite if (args.real_composite / "composite.json").is_file() else None
-    result = run(args.out.resolve(), args.overrides, args.pictures, composite)
+    result = run(args.out.resolve(), args.overrides, args.pictures, composite, args.seeds)
     m = result["metrics"]
     print()
-    print("LiMoSeg on the synthetic validation sequence (BEV moving IoU, point moving IoU):")
+    members = f" (an ensemble of seeds {args.seeds})" if args.seeds else ""
+    print(
+        f"LiMoSeg{members} on the synthetic validation sequence (BEV moving IoU, point moving IoU):"
+    )
     for key in sorted(m):
         if "iou" in key:
             print(f"  {key:<34s} {m[key]:.4f}")

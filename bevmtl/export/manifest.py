@@ -129,8 +129,8 @@ def build_manifest(
     opset: int,
     ir_version: int,
     exporter: str,
-    checkpoint: str | None,
-    checkpoint_sha256: str | None,
+    checkpoint: str | list[str] | None,
+    checkpoint_sha256: str | list[str] | None,
     target: Mapping[str, Any],
     variants: Mapping[str, Mapping[str, Any]],
     reports: Mapping[str, Any] | None = None,
@@ -148,7 +148,8 @@ def build_manifest(
             (``Task.export_info()``: classes, decode rule, ...); recorded under ``tasks``.
         classes: output name -> extra entries of that output's record (default none).
         opset / ir_version / exporter: of the ONNX files.
-        checkpoint / checkpoint_sha256: where the weights came from.
+        checkpoint / checkpoint_sha256: where the weights came from (lists, in member order,
+            for an ensemble).
         target: ``ExportTarget.to_dict()``.
         variants: precision -> ``{"file", "sha256", "size_mb", ...}``.
         reports: parity / quantization / evaluation reports.

@@ -221,7 +221,7 @@ def export_model(
     out_dir: str | os.PathLike[str],
     target: ExportTarget | None = None,
     options: ExportOptions | None = None,
-    checkpoint: str | os.PathLike[str] | None = None,
+    checkpoint: str | os.PathLike[str] | Sequence[str | os.PathLike[str]] | None = None,
     model_config: Mapping[str, Any] | None = None,
 ) -> ExportResult:
     """Export ``model`` for ``target`` into ``out_dir`` (see the module docstring).
@@ -239,7 +239,8 @@ def export_model(
             artefacts, such as Hydra's ``.hydra/`` or a ``source.ckpt``, are left alone).
         target: the deployment target (default: ``ExportTarget()``, the CPU).
         options: export settings.
-        checkpoint: the checkpoint file the weights came from (hashed into the manifest).
+        checkpoint: the checkpoint file the weights came from (hashed into the manifest), or
+            the files of an ensemble's members (each hashed; the manifest lists them in order).
         model_config: the model's config, recorded in the manifest.
 
     Raises:
@@ -266,7 +267,14 @@ def export_model(
         _dataset(datamodule, opts.parity_split, datamodule.val_split, "parity_split"),
         opts.parity_windows,
     )
-    checksum = sha256_file(checkpoint) if checkpoint is not None else None
+    checksum: str | list[str] | None = None
+    source: str | list[str] | None = None
+    if checkpoint is not None:
+        from bevmtl.checkpoint import checkpoint_paths
+
+        paths = checkpoint_paths(checkpoint)
+        sums = [sha256_file(p) for p in paths]
+        source, checksum = (paths[0], sums[0]) if len(paths) == 1 else (paths, sums)
     with _staging(out) as folder:
         work = _Work(folder, opts, {"options": opts.to_dict()}, model)
         io = _onnx_fp32(work, graph)
@@ -275,7 +283,7 @@ def export_model(
         _onnx_variants(work, io, target, datamodule, cal_set, torch_fp32, parity_set)
         trt = _engine_stage(work, io, target, torch_fp32, parity_set, checksum)
         table, rows = _evaluation_stage(work, datamodule, graph, torch_fp32, trt)
-        manifest = _write(work, io, encoder, checksum, checkpoint, target, model_config)
+        manifest = _write(work, io, encoder, checksum, source, target, model_config)
     files = {name: out / path.name for name, path in work.files.items()}
     return ExportResult(out, manifest, files, table, rows)
 
@@ -462,20 +470,29 @@ def _onnx_variants(
         )
 
 
+def _checksum_text(checksum: str | list[str] | None) -> str:
+    """The build script's line naming the weights: one checkpoint's sha256 or each member's."""
+    if checksum is None:
+        return "checkpoint: in-memory model"
+    if isinstance(checksum, list):
+        return "checkpoints (an ensemble) sha256 " + ", ".join(checksum)
+    return f"checkpoint sha256 {checksum}"
+
+
 def _engine_stage(
     work: _Work,
     io: GraphIO,
     target: ExportTarget,
     torch_fp32: TorchBackend,
     windows: Sequence[np.ndarray],
-    checksum: str | None,
+    checksum: str | list[str] | None,
 ) -> dict[str, Backend]:
     """Stage 4, for a target with engines: ``build_engine.sh``, and the engines themselves
     where TensorRT runs here; returns the TensorRT backends built."""
     if not target.engine:
         return {}
     header = [
-        f"checkpoint sha256 {checksum}" if checksum else "checkpoint: in-memory model",
+        _checksum_text(checksum),
         "inputs " + ", ".join(f"{s.name} {tuple(s.shape)}" for s in io.inputs),
     ]
     script = work.folder / "build_engine.sh"
@@ -525,8 +542,8 @@ def _write(
     work: _Work,
     io: GraphIO,
     encoder: Any,
-    checksum: str | None,
-    checkpoint: Any,
+    checksum: str | list[str] | None,
+    checkpoint: str | list[str] | None,
     target: ExportTarget,
     model_config: Mapping[str, Any] | None,
 ) -> dict[str, Any]:
@@ -543,7 +560,7 @@ def _write(
         opset=opts.opset,
         ir_version=int(ir),
         exporter=opts.exporter,
-        checkpoint=str(checkpoint) if checkpoint is not None else None,
+        checkpoint=checkpoint,
         checkpoint_sha256=checksum,
         target=target.to_dict(),
         variants=work.variants,
@@ -654,7 +671,7 @@ def _evaluate(
 
 
 def export_checkpoint(
-    ckpt_path: str | os.PathLike[str],
+    ckpt_path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
     datamodule: Any,
     out_dir: str | os.PathLike[str],
     target: ExportTarget | None = None,
@@ -670,6 +687,6 @@ def export_checkpoint(
     """
     from bevmtl.checkpoint import check_data, load_model
 
-    model, cfg = load_model(Path(ckpt_path), trusted=trusted_targets)
+    model, cfg = load_model(ckpt_path, trusted=trusted_targets)
     check_data(cfg, datamodule, f"ckpt_path={ckpt_path}")
     return export_model(model, datamodule, out_dir, target, options, ckpt_path, cfg.get("model"))

@@ -211,9 +211,14 @@ class BEVSemSegTask(Task):
     def merge_mirrored(
         self, outputs: Mapping[str, Tensor], mirrored: Mapping[str, Tensor]
     ) -> dict[str, Tensor]:
-        """Test-time mirroring: a cell's class does not change in the mirror, so the two views'
-        class probabilities are averaged (returned as logits)."""
-        return {"logits": mean_softmax_logits(outputs["logits"], mirrored["logits"])}
+        """Test-time mirroring: a cell's class does not change in the mirror, so the two views
+        merge as any views do (``merge_views``)."""
+        return self.merge_views([outputs, mirrored])
+
+    def merge_views(self, views: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
+        """Several views (ensemble members): their class probabilities averaged, returned as
+        logits."""
+        return {"logits": mean_softmax_logits(*(v["logits"] for v in views))}
 
     # ------------------------------------------------------------------ metrics
 
