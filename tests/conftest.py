@@ -421,6 +421,29 @@ def tiny_ckpt(tiny_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path
     return path
 
 
+def _perturbed_checkpoint(src: Path, out: Path, seed: int = 1, **data: Any) -> Path:
+    """``src`` (a bevmtl checkpoint) saved to ``out`` with every convolution kernel scaled
+    cell by cell by ``1 + 0.5 N(0, 1)`` (seeded): another model of the same config, e.g. an
+    ensemble's second member; ``data`` replaces keys of its stored ``data`` config."""
+    import torch
+
+    ckpt = torch.load(src, map_location="cpu", weights_only=True)
+    gen = torch.Generator().manual_seed(seed)
+    for value in ckpt["state_dict"].values():
+        if value.is_floating_point() and value.ndim == 4:
+            value.mul_(1.0 + 0.5 * torch.randn(value.shape, generator=gen))
+    ckpt["hyper_parameters"]["config"]["data"].update(data)
+    torch.save(ckpt, out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def perturbed_checkpoint() -> Callable[..., Path]:
+    """``perturbed_checkpoint(src, out, seed=1, **data) -> out``: another model of ``src``'s
+    config (``_perturbed_checkpoint``)."""
+    return _perturbed_checkpoint
+
+
 # ----------------------------------------------------------------------------- config groups
 
 

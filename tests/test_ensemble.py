@@ -163,23 +163,10 @@ def test_detection_views_weight_each_regression_by_its_centre_probability() -> N
 # ----------------------------------------------------------------------------- checkpoints
 
 
-def _variant(tiny_ckpt: Path, out: Path, seed: int, **data: Any) -> Path:
-    """``tiny_ckpt`` with its convolutions perturbed (another model of the same config), and
-    ``data`` keys of the stored config replaced."""
-    ckpt = torch.load(tiny_ckpt, map_location="cpu", weights_only=True)
-    gen = torch.Generator().manual_seed(seed)
-    for value in ckpt["state_dict"].values():
-        if value.is_floating_point() and value.ndim == 4:
-            value.mul_(1.0 + 0.5 * torch.randn(value.shape, generator=gen))
-    ckpt["hyper_parameters"]["config"]["data"].update(data)
-    torch.save(ckpt, out)
-    return out
-
-
 def test_load_model_builds_an_ensemble_of_checkpoints_that_agree(
-    tiny_ckpt: Path, tmp_path: Path
+    tiny_ckpt: Path, perturbed_checkpoint: Any, tmp_path: Path
 ) -> None:
-    other = _variant(tiny_ckpt, tmp_path / "other.ckpt", 1)
+    other = perturbed_checkpoint(tiny_ckpt, tmp_path / "other.ckpt")
     first, _ = load_model(tiny_ckpt)
     second, _ = load_model(other)
     ensemble, config = load_model([tiny_ckpt, other])
@@ -195,7 +182,7 @@ def test_load_model_builds_an_ensemble_of_checkpoints_that_agree(
     for member in ensemble.members:
         assert member.tasks["motion"].decode_options() == first_options
 
-    moved = _variant(tiny_ckpt, tmp_path / "moved.ckpt", 2, num_frames=2)
+    moved = perturbed_checkpoint(tiny_ckpt, tmp_path / "moved.ckpt", 2, num_frames=2)
     with pytest.raises(CheckpointError, match=r"moved.ckpt: trained with data.num_frames=2"):
         load_model([tiny_ckpt, other, moved])
 
@@ -218,6 +205,7 @@ def test_eval_infer_and_export_take_a_list_of_checkpoints(
     tiny_ckpt: Path,
     tiny_overrides: list[str],
     tiny_datamodule: Any,
+    perturbed_checkpoint: Any,
     tmp_path: Path,
 ) -> None:
     from bevmtl.cli.eval import evaluate
@@ -226,7 +214,7 @@ def test_eval_infer_and_export_take_a_list_of_checkpoints(
     from bevmtl.data.semantickitti import SemanticKITTISequence, read_label
     from bevmtl.tasks.motion import points_from_cells
 
-    other = _variant(tiny_ckpt, tmp_path / "other.ckpt", 1)
+    other = perturbed_checkpoint(tiny_ckpt, tmp_path / "other.ckpt")
     pair = f"ckpt_path=[{tiny_ckpt},{other}]"
     ensemble, _ = load_model([tiny_ckpt, other])
     task = ensemble.tasks["motion"]

@@ -424,6 +424,46 @@ def test_real_metrics_by_hand(composite: tuple[Path, dict[str, Any]], tmp_path: 
     assert m["real/fp_per_scan"] == m["real/static_fp_per_scan"] == 3.0
 
 
+@pytest.mark.slow  # evaluates an ensemble on 24 real scans (Lightning)
+def test_cli_runs_scores_the_ensemble_of_runs(
+    composite: tuple[Path, dict[str, Any]],
+    tiny_ckpt: Path,
+    perturbed_checkpoint: Any,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``bevmtl-composite runs ROOT RUN RUN --ensemble OUT``: the two runs' best checkpoints
+    predict the composite as one ensemble; OUT gets the predictions and the figures with both
+    checkpoints; the figures are those of the files written; fewer than two runs is refused."""
+    from bevmtl.cli.composite import main, real_metrics, score_grid
+
+    root, _ = composite
+    runs = []
+    for i in range(2):
+        run = tmp_path / f"run{i}"
+        (run / "checkpoints").mkdir(parents=True)
+        best = run / "checkpoints" / "best-epoch000.ckpt"
+        if i == 0:
+            best.write_bytes(tiny_ckpt.read_bytes())
+        else:
+            perturbed_checkpoint(tiny_ckpt, best)
+        runs.append(run)
+    out = tmp_path / "ensemble"
+    assert main(["runs", str(root), *map(str, runs), "--ensemble", str(out)]) == 0
+    assert f"wrote real_composite.json into {out}" in capsys.readouterr().out
+    record = json.loads((out / "real_composite.json").read_text())
+    assert record["checkpoints"] == [str(r / "checkpoints" / "best-epoch000.ckpt") for r in runs]
+    grid = score_grid(str(tiny_ckpt), None)
+    preds = out / "real_composite" / "predictions"
+    expected = real_metrics(root, score_predictions(root, preds, grid))
+    for key, value in expected.items():
+        assert record[key] == pytest.approx(value, nan_ok=True)
+    assert not any((r / "real_composite.json").exists() for r in runs)  # nothing per run
+    with pytest.raises(SystemExit):
+        main(["runs", str(root), str(runs[0]), "--ensemble", str(out)])
+    assert "--ensemble needs at least two runs, got 1" in capsys.readouterr().err
+
+
 @pytest.mark.slow  # evaluates a checkpoint on 24 real scans (Lightning)
 def test_cli_runs_scores_a_sweep_and_the_report_adds_it(
     composite: tuple[Path, dict[str, Any]],

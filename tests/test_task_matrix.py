@@ -278,7 +278,9 @@ def test_mirrored_test_time_augmentation_for_every_task(
 
 
 @pytest.mark.slow
-def test_an_ensemble_of_every_task(trained: dict[str, Any], tmp_path: Path) -> None:
+def test_an_ensemble_of_every_task(
+    trained: dict[str, Any], perturbed_checkpoint: Any, tmp_path: Path
+) -> None:
     """Two checkpoints of every task set run as one model (``load_model`` of a list): each
     task's class probabilities are the mean of the two models', every task decodes the merged
     outputs, and an ensemble of a checkpoint with itself answers as that checkpoint."""
@@ -286,13 +288,7 @@ def test_an_ensemble_of_every_task(trained: dict[str, Any], tmp_path: Path) -> N
 
     from bevmtl.checkpoint import load_model
 
-    ckpt = torch.load(trained["ckpt"], map_location="cpu", weights_only=True)
-    gen = torch.Generator().manual_seed(1)
-    for value in ckpt["state_dict"].values():
-        if value.is_floating_point() and value.ndim == 4:  # another model of the same config
-            value.mul_(1.0 + 0.5 * torch.randn(value.shape, generator=gen))
-    other = tmp_path / "other.ckpt"
-    torch.save(ckpt, other)
+    other = perturbed_checkpoint(trained["ckpt"], tmp_path / "other.ckpt")
     alone, _ = load_model(trained["ckpt"])
     second, _ = load_model(other)
     pair, _ = load_model([trained["ckpt"], other])

@@ -208,6 +208,40 @@ def test_main_job_trains_evaluates_and_draws(tiny_root: Path, tmp_path: Path) ->
     assert img.shape[:2] == (4 * 128, 4 * 4 * 96 + 3 * 8)
 
 
+def test_main_job_with_seeds_evaluates_the_ensemble_of_its_runs(
+    tiny_root: Path, tmp_path: Path
+) -> None:
+    """``--seeds 0,1``: one whole training per seed (``OUT/seed_S``), then the evaluation of
+    their ensemble in ``OUT``, whose figures are those of ``bevmtl-eval`` on both checkpoints."""
+    from bevmtl.checkpoint import load_model
+    from bevmtl.cli.main import run
+    from bevmtl.models.ensemble import ModelEnsemble
+
+    overrides = [
+        f"data.root={tiny_root}",
+        "data.splits={train:['00'],val:['01'],test:['01']}",
+        "trainer.max_epochs=1",
+        "trainer.limit_train_batches=2",
+        "logger=none",
+    ]
+    result = run(tmp_path / "main", overrides, pictures=0, seeds=[0, 1])
+    ckpts = result["checkpoint"].split(", ")
+    assert [Path(c).parents[1].name for c in ckpts] == ["seed_0", "seed_1"]
+    model, _ = load_model(ckpts)
+    (first, _), (second, _) = load_model(ckpts[0]), load_model(ckpts[1])
+    assert isinstance(model, ModelEnsemble)
+    bev = torch.rand(1, 3, 5, 128, 96)  # the quickstart channels and grid (tiny data: 0.2 m)
+
+    def probs(m: Any) -> torch.Tensor:
+        with torch.no_grad():
+            return m({"bev": bev})["motion"]["logits"].softmax(1)
+
+    assert not torch.allclose(probs(first), probs(second))  # two seeds, two models
+    torch.testing.assert_close(probs(model), (probs(first) + probs(second)) / 2)
+    written = json.loads((tmp_path / "main" / "metrics.json").read_text())
+    assert written["val/motion/bev_iou"] == pytest.approx(result["metrics"]["val/motion/bev_iou"])
+
+
 def test_unseen_motion_is_ignored_in_the_chosen_splits_only(
     tiny_root: Path, tiny_datamodule: Any, tmp_path: Path
 ) -> None:
