@@ -311,6 +311,55 @@ def _load_one(path: str, trusted: Iterable[str]) -> tuple[MultiTaskModel, dict[s
     return model.eval(), config
 
 
+def _check_members(paths: Sequence[str], loaded: Sequence[tuple[Any, dict[str, Any]]]) -> None:
+    """``CheckpointError`` naming the file of the first ensemble member that does not fit the
+    first checkpoint: another data contract (``TRAINED_DATA_KEYS``), other tasks (names, task
+    classes and the ``classes`` of their ``Task.export_info``, in order), or raw outputs of other
+    keys or shapes for one window of zeros (a head at another stride or with more classes).
+    Decode settings may differ: the first checkpoint's are set on every member."""
+    first_model, first_config = loaded[0]
+    first_data = first_config.get("data") or {}
+    grid = grid_from_config(first_config, f"ckpt_path={paths[0]}")
+    channels = len(first_data.get("channels") or ())
+    window = torch.zeros(1, int(first_data.get("num_frames", 3)), channels, *grid.shape)
+
+    def outputs(model: Any) -> dict[str, dict[str, tuple[int, ...]]]:
+        with torch.no_grad():
+            raw = model({"bev": window})
+        return {t: {k: tuple(v.shape) for k, v in o.items()} for t, o in raw.items()}
+
+    def tasks(model: Any) -> dict[str, str]:
+        return {
+            n: f"a {type(t).__name__} of classes {t.export_info().get('classes')}"
+            for n, t in model.named_tasks()
+        }
+
+    want_tasks, want_outputs = tasks(first_model), outputs(first_model) if channels else None
+    for p, (model, config) in zip(paths[1:], loaded[1:], strict=True):
+        data = config.get("data") or {}
+        for key in TRAINED_DATA_KEYS:
+            if data.get(key) != first_data.get(key):
+                raise CheckpointError(
+                    f"ckpt_path={p}: trained with data.{key}={data.get(key)}, but "
+                    f"{paths[0]} with {first_data.get(key)}: an ensemble's members must "
+                    "see the same input"
+                )
+        own = tasks(model)
+        for name in sorted(set(own) | set(want_tasks)):
+            if own.get(name) != want_tasks.get(name):
+                raise CheckpointError(
+                    f"ckpt_path={p}: task {name!r} is {own.get(name, 'absent')}, in "
+                    f"{paths[0]} {want_tasks.get(name, 'absent')}: an ensemble's members must "
+                    "have the same tasks"
+                )
+        if want_outputs is not None and (got := outputs(model)) != want_outputs:
+            name = next(n for n in want_outputs if got.get(n) != want_outputs[n])
+            raise CheckpointError(
+                f"ckpt_path={p}: task {name!r} outputs {got.get(name)}, in {paths[0]} "
+                f"{want_outputs[name]}: an ensemble's members must have the same outputs"
+            )
+
+
 def load_model(
     path: CheckpointPaths, trusted: Iterable[str] = ()
 ) -> tuple[MultiTaskModel, dict[str, Any]]:
@@ -333,22 +382,13 @@ def load_model(
     from bevmtl.models.ensemble import ModelEnsemble
 
     loaded = [_load_one(p, trusted) for p in paths]
-    first_data = loaded[0][1].get("data") or {}
-    for p, (_, config) in zip(paths[1:], loaded[1:], strict=True):
-        data = config.get("data") or {}
-        for key in TRAINED_DATA_KEYS:
-            if data.get(key) != first_data.get(key):
-                raise CheckpointError(
-                    f"ckpt_path={p}: trained with data.{key}={data.get(key)}, but "
-                    f"{paths[0]} with {first_data.get(key)}: an ensemble's members must "
-                    "see the same input"
-                )
+    _check_members(paths, loaded)
     members = [model for model, _ in loaded]
     options = {name: task.decode_options() for name, task in members[0].named_tasks()}
     try:
         ensemble = ModelEnsemble(members)
-    except ValueError as err:
-        raise CheckpointError(f"ckpt_path={paths}: {err}") from err
+    except ValueError as err:  # a task without a view rule (the members agree, checked above)
+        raise CheckpointError(f"ckpt_path={paths[0]}: {err}") from err
     ensemble.set_decode_options(options)
     config = dict(loaded[0][1])
     config["ensemble"] = list(paths)
@@ -367,7 +407,7 @@ def load_with_data(
     from bevmtl.config import build
 
     model, config = load_model(path, trusted)
-    where = f"ckpt_path={path}"
+    where = f"ckpt_path={', '.join(checkpoint_paths(path))}"
     apply_trained_data(data_cfg, config, where)
     datamodule = build(data_cfg)
     check_data(config, datamodule, where)  # a mixed module's sources follow data.grid

@@ -210,9 +210,14 @@ class StreamingPredictor:
         (``bevmtl.models.ensemble``; ``load_model`` checks that they agree). ``tta``: test-time
         augmentation (``MultiTaskModel.set_test_time_augmentation``: ``none`` or ``mirror``;
         ``ConfigError`` where the model cannot)."""
-        from bevmtl.checkpoint import apply_test_time_augmentation, grid_from_config, load_model
+        from bevmtl.checkpoint import (
+            apply_test_time_augmentation,
+            checkpoint_paths,
+            grid_from_config,
+            load_model,
+        )
 
-        where = f"ckpt_path={ckpt_path}"
+        where = f"ckpt_path={', '.join(checkpoint_paths(ckpt_path))}"
         model, cfg = load_model(ckpt_path, trusted=trusted_targets)
         data = cfg.get("data", {})
         grid = grid_from_config(cfg, where)

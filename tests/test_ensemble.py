@@ -167,6 +167,9 @@ def test_load_model_builds_an_ensemble_of_checkpoints_that_agree(
     tiny_ckpt: Path, perturbed_checkpoint: Any, tmp_path: Path
 ) -> None:
     other = perturbed_checkpoint(tiny_ckpt, tmp_path / "other.ckpt")
+    stored = torch.load(other, map_location="cpu", weights_only=True)
+    stored["hyper_parameters"]["config"]["model"]["tasks"]["motion"]["threshold"] = 0.7
+    torch.save(stored, other)  # its own operating point, which the ensemble does not take
     first, _ = load_model(tiny_ckpt)
     second, _ = load_model(other)
     ensemble, config = load_model([tiny_ckpt, other])
@@ -179,12 +182,44 @@ def test_load_model_builds_an_ensemble_of_checkpoints_that_agree(
     torch.testing.assert_close(_probs(ensemble, bev), (one + two) / 2)
     # the first checkpoint's decode options hold for every member
     first_options = first.tasks["motion"].decode_options()
+    assert second.tasks["motion"].threshold == 0.7 != first_options["threshold"]
     for member in ensemble.members:
         assert member.tasks["motion"].decode_options() == first_options
 
     moved = perturbed_checkpoint(tiny_ckpt, tmp_path / "moved.ckpt", 2, num_frames=2)
     with pytest.raises(CheckpointError, match=r"moved.ckpt: trained with data.num_frames=2"):
         load_model([tiny_ckpt, other, moved])
+
+
+def _detector(classes: tuple[str, ...], yaw_bins: int = 8) -> MultiTaskModel:
+    from bevmtl.models.backbone import BEVDetNetBackbone
+
+    torch.manual_seed(0)
+    backbone = BEVDetNetBackbone(in_channels=3, widths=(4, 4, 8, 8, 8), stem_channels=4)
+    head = KeypointHead(
+        backbone.out_channels["out"], len(classes), hidden_channels=4, num_yaw_bins=yaw_bins
+    )
+    task = KeypointDetectionTask(head, SQUARE, classes=classes)
+    return MultiTaskModel({"detection": task}, backbone=backbone).eval()
+
+
+def test_members_that_do_not_fit_the_first_are_named() -> None:
+    """Another class order, or a head with other outputs: one line naming that file."""
+    from bevmtl.checkpoint import _check_members
+
+    config = {"data": {"grid": SQUARE.to_dict(), "channels": ["a", "b", "c"], "num_frames": 3}}
+    cars = ("car", "pedestrian", "cyclist")
+    paths = ["a.ckpt", "b.ckpt"]
+    _check_members(paths, [(_detector(cars), config), (_detector(cars), config)])
+    swapped = ("pedestrian", "car", "cyclist")
+    with pytest.raises(CheckpointError, match=r"^ckpt_path=b.ckpt: task 'detection' is a Keyp"):
+        _check_members(paths, [(_detector(cars), config), (_detector(swapped), config)])
+    with pytest.raises(CheckpointError, match=r"b.ckpt: task 'detection' outputs .*same outputs"):
+        _check_members(paths, [(_detector(cars), config), (_detector(cars, 12), config)])
+    with pytest.raises(
+        CheckpointError, match=r"b.ckpt: task 'detection' is a Keypoi.*a.ckpt absent"
+    ):
+        _check_members(paths, [(_member(0), config), (_detector(cars), config)])
 
 
 def test_checkpoint_paths_of_one_path_or_a_list() -> None:
@@ -249,6 +284,37 @@ def test_eval_infer_and_export_take_a_list_of_checkpoints(
         sem, _ = read_label(path / f"{seq.frame_ids[i]:06d}.label")
         np.testing.assert_array_equal(sem, np.where(ref, RAW_MOVING, RAW_STATIC))
     assert 0.0 <= metrics["val/motion/bev_iou"] <= 1.0
+    # a swept forward option reaches every member: its row is that option's own evaluation
+    swept = compose_cfg(
+        "eval",
+        [
+            f"data.root={tiny_root}",
+            *tiny_overrides[:6],
+            pair,
+            "split=val",
+            "write_predictions=false",
+            "+sweep.motion.static_without_past=[false]",
+        ],
+        tmp_path / "swept",
+    )
+    evaluate(swept)
+    (row,) = json.loads((tmp_path / "swept" / "sweep.json").read_text())
+    alone = compose_cfg(
+        "eval",
+        [
+            f"data.root={tiny_root}",
+            *tiny_overrides[:6],
+            pair,
+            "split=val",
+            "write_predictions=false",
+            "+decode.motion.static_without_past=false",
+        ],
+        tmp_path / "alone",
+    )
+    separate = evaluate(alone)
+    for name, value in row["metrics"].items():
+        assert value == pytest.approx(separate[f"val/motion/{name}"]), name
+    assert row["metrics"]["bev_iou"] != pytest.approx(metrics["val/motion/bev_iou"])
 
     # the export's graph holds both members: its logits are the ensemble's
     pytest.importorskip("onnxruntime")

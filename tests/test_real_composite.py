@@ -459,6 +459,13 @@ def test_cli_runs_scores_the_ensemble_of_runs(
     for key, value in expected.items():
         assert record[key] == pytest.approx(value, nan_ok=True)
     assert not any((r / "real_composite.json").exists() for r in runs)  # nothing per run
+    # the ensemble's labels are neither run's own
+    assert main(["runs", str(root), str(runs[0])]) == 0
+    own = runs[0] / "real_composite" / "predictions" / "sequences"
+    files = sorted((preds / "sequences").glob("*/predictions/*.label"))
+    assert files and any(
+        (f.read_bytes() != (own / f.relative_to(preds / "sequences")).read_bytes()) for f in files
+    )
     with pytest.raises(SystemExit):
         main(["runs", str(root), str(runs[0]), "--ensemble", str(out)])
     assert "--ensemble needs at least two runs, got 1" in capsys.readouterr().err

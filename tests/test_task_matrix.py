@@ -309,4 +309,11 @@ def test_an_ensemble_of_every_task(
             if key == "heatmap":
                 mean = (value.sigmoid() + b[task][key].sigmoid()) / 2
                 torch.testing.assert_close(merged[task][key].sigmoid(), mean, msg=key)
-        assert pair.tasks[task].decode(merged[task])  # the first model's task decodes them
+        if task == "detection":  # regressions: each model's weighted by its centre probability
+            wa = a[task]["heatmap"].sigmoid().amax(1, keepdim=True)
+            wb = b[task]["heatmap"].sigmoid().amax(1, keepdim=True)
+            for key in ("offset", "z", "size"):
+                mean = (wa * a[task][key] + wb * b[task][key]) / (wa + wb)
+                torch.testing.assert_close(merged[task][key], mean, msg=key)
+        decoded = pair.tasks[task].decode(merged[task])  # the first model's task decodes them
+        assert decoded and all(torch.isfinite(v.float()).all() for v in decoded.values())

@@ -238,8 +238,31 @@ def test_main_job_with_seeds_evaluates_the_ensemble_of_its_runs(
 
     assert not torch.allclose(probs(first), probs(second))  # two seeds, two models
     torch.testing.assert_close(probs(model), (probs(first) + probs(second)) / 2)
-    written = json.loads((tmp_path / "main" / "metrics.json").read_text())
-    assert written["val/motion/bev_iou"] == pytest.approx(result["metrics"]["val/motion/bev_iou"])
+    # the figures are bevmtl-eval's of both checkpoints, not of the first alone
+    from omegaconf import open_dict
+
+    from bevmtl.cli.common import compose_config
+    from bevmtl.cli.eval import evaluate
+
+    def scored(ckpt: Any, out: str) -> dict[str, float]:
+        cfg = compose_config(
+            "eval",
+            [
+                f"ckpt_path={ckpts[0]}",
+                f"paths.output_dir={tmp_path / out}",
+                "split=val",
+                "write_predictions=false",
+                *overrides[:2],
+            ],
+        )
+        with open_dict(cfg):
+            cfg.ckpt_path = ckpt
+        return evaluate(cfg)
+
+    both, first_alone = scored(ckpts, "both"), scored(ckpts[0], "first")
+    loss = "val/motion/loss"
+    assert result["metrics"][loss] == pytest.approx(both[loss])
+    assert result["metrics"][loss] != pytest.approx(first_alone[loss])
 
 
 def test_unseen_motion_is_ignored_in_the_chosen_splits_only(

@@ -685,8 +685,8 @@ def export_checkpoint(
         CheckpointError: not a bevmtl checkpoint, weights that do not fit its model, a model
             that is not a ``MultiTaskModel``, or data that does not match.
     """
-    from bevmtl.checkpoint import check_data, load_model
+    from bevmtl.checkpoint import check_data, checkpoint_paths, load_model
 
     model, cfg = load_model(ckpt_path, trusted=trusted_targets)
-    check_data(cfg, datamodule, f"ckpt_path={ckpt_path}")
+    check_data(cfg, datamodule, f"ckpt_path={', '.join(checkpoint_paths(ckpt_path))}")
     return export_model(model, datamodule, out_dir, target, options, ckpt_path, cfg.get("model"))
