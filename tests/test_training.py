@@ -186,18 +186,23 @@ def test_limoseg_overfits_one_synthetic_batch(tiny_root: Path, tiny_datamodule: 
     assert float(task.metrics["val"]["bev_iou"].compute()) >= 0.95
 
 
-def test_main_job_trains_evaluates_and_draws(tiny_root: Path, tmp_path: Path) -> None:
-    from matplotlib import image as mpimg
-
-    from bevmtl.cli.main import run
-
-    overrides = [
-        f"data.root={tiny_root}",
+def _main_job_overrides(root: Path) -> list[str]:
+    """The main job's training overrides for the tiny data: one epoch of two batches."""
+    return [
+        f"data.root={root}",
         "data.splits={train:['00'],val:['01'],test:['01']}",
         "trainer.max_epochs=1",
         "trainer.limit_train_batches=2",
         "logger=none",
     ]
+
+
+def test_main_job_trains_evaluates_and_draws(tiny_root: Path, tmp_path: Path) -> None:
+    from matplotlib import image as mpimg
+
+    from bevmtl.cli.main import run
+
+    overrides = _main_job_overrides(tiny_root)
     result = run(tmp_path / "main", overrides, pictures=1)
     assert 0.0 <= result["metrics"]["val/motion/bev_iou"] <= 1.0
     assert (tmp_path / "main" / "metrics.md").read_text().startswith("| metric | value |")
@@ -217,13 +222,7 @@ def test_main_job_with_seeds_evaluates_the_ensemble_of_its_runs(
     from bevmtl.cli.main import run
     from bevmtl.models.ensemble import ModelEnsemble
 
-    overrides = [
-        f"data.root={tiny_root}",
-        "data.splits={train:['00'],val:['01'],test:['01']}",
-        "trainer.max_epochs=1",
-        "trainer.limit_train_batches=2",
-        "logger=none",
-    ]
+    overrides = _main_job_overrides(tiny_root)
     result = run(tmp_path / "main", overrides, pictures=0, seeds=[0, 1])
     ckpts = result["checkpoint"].split(", ")
     assert [Path(c).parents[1].name for c in ckpts] == ["seed_0", "seed_1"]
