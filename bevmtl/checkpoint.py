@@ -371,9 +371,10 @@ def load_model(
 
     Several paths build a ``bevmtl.models.ensemble.ModelEnsemble`` of their models (each file
     checked as one is). They must have been trained on the same data contract (grid,
-    channels, T, label rule: ``TRAINED_DATA_KEYS``) and have the same tasks; the config
-    returned is the first one's, with ``"ensemble"``: the paths in order. Its decode options
-    (threshold ...) are the first checkpoint's, set on every member.
+    channels, T, label rule: ``TRAINED_DATA_KEYS``) and have the same tasks, classes and raw
+    output shapes (``_check_members``: a ``CheckpointError`` names the first file that does
+    not fit); the config returned is the first one's, with ``"ensemble"``: the paths in order.
+    Its decode options (threshold ...) are the first checkpoint's, set on every member.
     """
     paths = checkpoint_paths(path)
     trusted = tuple(trusted)

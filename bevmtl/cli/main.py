@@ -12,9 +12,11 @@
    real scan inside the model's grid (``--real-composite ROOT`` for another folder).
 
 Everything goes to ``outputs/main/`` (checkpoints, TensorBoard and CSV logs, ``metrics.md``,
-``predictions/``, ``bev_*.png``). Extra arguments are Hydra overrides for training, e.g.
-``python3 dev.py run trainer.max_epochs=5`` or ``python3 dev.py run data=semantickitti
-data.root=/data/semantickitti experiment=limoseg``.
+``predictions/``, ``bev_*.png``). ``--seeds 0,1,2`` trains one model per seed instead
+(``outputs/main/seed_<s>/``, each a whole training) and evaluates, draws and scores their
+ensemble (``bevmtl.models.ensemble``) in ``outputs/main/``. Extra arguments are Hydra
+overrides for training, e.g. ``python3 dev.py run trainer.max_epochs=5`` or ``python3 dev.py run
+data=semantickitti data.root=/data/semantickitti experiment=limoseg``.
 """
 
 from __future__ import annotations
@@ -184,6 +186,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("overrides", nargs="*", help="Hydra overrides for training")
     args = ap.parse_args(argv)
+    if args.seeds and any(o.split("=")[0].lstrip("+~") == "seed" for o in args.overrides):
+        ap.error("--seeds sets each run's seed: drop the seed= override")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     register_resolvers()
     composite = args.real_composite if (args.real_composite / "composite.json").is_file() else None
