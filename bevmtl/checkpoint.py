@@ -58,6 +58,7 @@ __all__ = [
     "check_state_dict",
     "check_targets",
     "checkpoint_paths",
+    "checkpoint_where",
     "grid_from_config",
     "is_url",
     "load_model",
@@ -296,6 +297,12 @@ def checkpoint_paths(value: Any) -> list[str]:
     raise CheckpointError(f"ckpt_path={value!r}: expected a checkpoint path or a list of them")
 
 
+def checkpoint_where(value: Any) -> str:
+    """``ckpt_path=a.ckpt`` (or ``ckpt_path=a.ckpt, b.ckpt`` for an ensemble): how a message
+    names the checkpoints ``value`` holds (``checkpoint_paths``)."""
+    return f"ckpt_path={', '.join(checkpoint_paths(value))}"
+
+
 def _load_one(path: str, trusted: Iterable[str]) -> tuple[MultiTaskModel, dict[str, Any]]:
     from bevmtl.models.multitask import MultiTaskModel
 
@@ -408,7 +415,7 @@ def load_with_data(
     from bevmtl.config import build
 
     model, config = load_model(path, trusted)
-    where = f"ckpt_path={', '.join(checkpoint_paths(path))}"
+    where = checkpoint_where(path)
     apply_trained_data(data_cfg, config, where)
     datamodule = build(data_cfg)
     check_data(config, datamodule, where)  # a mixed module's sources follow data.grid

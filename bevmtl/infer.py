@@ -50,6 +50,7 @@ from bevmtl.data.semantickitti import DataError, Frame, Window
 from bevmtl.export.runtime import Backend, TorchBackend, open_backend
 
 if TYPE_CHECKING:
+    from bevmtl.checkpoint import CheckpointPaths
     from bevmtl.data.odometry import LidarOdometry
     from bevmtl.models.multitask import MultiTaskModel
 
@@ -196,7 +197,7 @@ class StreamingPredictor:
     @classmethod
     def from_checkpoint(
         cls,
-        ckpt_path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+        ckpt_path: CheckpointPaths,
         device: str = "cpu",
         threads: int | None = None,
         half: bool = False,
@@ -212,12 +213,12 @@ class StreamingPredictor:
         ``ConfigError`` where the model cannot)."""
         from bevmtl.checkpoint import (
             apply_test_time_augmentation,
-            checkpoint_paths,
+            checkpoint_where,
             grid_from_config,
             load_model,
         )
 
-        where = f"ckpt_path={', '.join(checkpoint_paths(ckpt_path))}"
+        where = checkpoint_where(ckpt_path)
         model, cfg = load_model(ckpt_path, trusted=trusted_targets)
         data = cfg.get("data", {})
         grid = grid_from_config(cfg, where)

@@ -238,24 +238,18 @@ def test_main_job_with_seeds_evaluates_the_ensemble_of_its_runs(
     assert not torch.allclose(probs(first), probs(second))  # two seeds, two models
     torch.testing.assert_close(probs(model), (probs(first) + probs(second)) / 2)
     # the figures are bevmtl-eval's of both checkpoints, not of the first alone
-    from omegaconf import open_dict
-
-    from bevmtl.cli.common import compose_config
-    from bevmtl.cli.eval import evaluate
+    from bevmtl.cli.eval import eval_config, evaluate
 
     def scored(ckpt: Any, out: str) -> dict[str, float]:
-        cfg = compose_config(
-            "eval",
+        cfg = eval_config(
+            ckpt,
             [
-                f"ckpt_path={ckpts[0]}",
                 f"paths.output_dir={tmp_path / out}",
                 "split=val",
                 "write_predictions=false",
                 *overrides[:2],
             ],
         )
-        with open_dict(cfg):
-            cfg.ckpt_path = ckpt
         return evaluate(cfg)
 
     both, first_alone = scored(ckpts, "both"), scored(ckpts[0], "first")

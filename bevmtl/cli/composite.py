@@ -32,9 +32,9 @@ import os
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from bevmtl.cli.common import cli_errors, compose_config, parse_decode_options
+from bevmtl.cli.common import cli_errors, parse_decode_options
 from bevmtl.data.real_composite import (
     CompositeScore,
     build_real_composite,
@@ -45,6 +45,9 @@ from bevmtl.data.real_composite import (
 from bevmtl.errors import BEVMTLError
 from bevmtl.fileio import atomic_write_text
 from bevmtl.geometry import BEVGrid
+
+if TYPE_CHECKING:
+    from bevmtl.checkpoint import CheckpointPaths
 
 __all__ = [
     "REAL_METRICS",
@@ -186,7 +189,7 @@ def format_scores(root: str | os.PathLike[str], scores: Mapping[str, CompositeSc
 
 
 def evaluate_on_composite(
-    ckpt: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+    ckpt: CheckpointPaths,
     root: str | os.PathLike[str],
     out: str | os.PathLike[str],
     overrides: Sequence[str] = (),
@@ -202,14 +205,12 @@ def evaluate_on_composite(
     """
     from omegaconf import open_dict
 
-    from bevmtl.checkpoint import checkpoint_paths, task_options
-    from bevmtl.cli.eval import evaluate
+    from bevmtl.checkpoint import task_options
+    from bevmtl.cli.eval import eval_config, evaluate
 
-    paths = checkpoint_paths(ckpt)
-    cfg = compose_config(
-        "eval",
+    cfg = eval_config(
+        ckpt,
         [
-            f"ckpt_path={paths[0]}",
             "data=real_composite",
             f"data.root={root}",
             f"paths.output_dir={out}",
@@ -217,10 +218,8 @@ def evaluate_on_composite(
             *overrides,
         ],
     )
-    with open_dict(cfg):
-        if len(paths) > 1:  # set here, not parsed from an override: paths may hold commas
-            cfg.ckpt_path = paths
-        if decode:
+    if decode:
+        with open_dict(cfg):
             cfg.decode = task_options(decode, "--decode")
     holder: dict[str, Any] = {}
     evaluate(cfg, keep=holder)  # its data module carries the checkpoint's grid
@@ -285,6 +284,24 @@ def _run_folders(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
     return runs
 
 
+def _score_into(
+    folder: Path,
+    ckpt: CheckpointPaths,
+    root: str | os.PathLike[str],
+    tta: str,
+    decode: dict[str, dict[str, Any]],
+    source: Mapping[str, Any],
+) -> dict[str, float]:
+    """Predict the composite with ``ckpt`` (predictions under ``folder/real_composite``), and
+    write its ``real_metrics`` with ``source`` (which checkpoints) and the settings to
+    ``folder/real_composite.json`` (atomically); returns the metrics."""
+    scores = evaluate_on_composite(ckpt, root, folder / "real_composite", [f"tta={tta}"], decode)
+    metrics = real_metrics(root, scores)
+    record = {**metrics, **source, "composite": str(root), "tta": tta, "decode": decode}
+    atomic_write_text(folder / REAL_METRICS, json.dumps(record, indent=2) + "\n")
+    return metrics
+
+
 def score_ensemble(
     root: str | os.PathLike[str],
     runs: Sequence[str | os.PathLike[str]],
@@ -309,18 +326,8 @@ def score_ensemble(
         ckpts.append(ckpt)
     if len(ckpts) < 2:
         raise BEVMTLError(f"--ensemble needs at least two runs, got {len(ckpts)}")
-    target = Path(out)
-    scores = evaluate_on_composite(ckpts, root, target / "real_composite", [f"tta={tta}"], decode)
-    metrics = real_metrics(root, scores)
-    record = {
-        **metrics,
-        "checkpoints": [str(c) for c in ckpts],
-        "composite": str(root),
-        "tta": tta,
-        "decode": decode,
-    }
-    atomic_write_text(target / REAL_METRICS, json.dumps(record, indent=2) + "\n")
-    return metrics
+    source = {"checkpoints": [str(c) for c in ckpts]}
+    return _score_into(Path(out), ckpts, root, tta, decode, source)
 
 
 def score_runs(
@@ -346,21 +353,10 @@ def score_runs(
             done.append((run, "no best checkpoint"))
             continue
         try:
-            scores = evaluate_on_composite(
-                ckpt, root, run / "real_composite", [f"tta={tta}"], decode
-            )
+            metrics = _score_into(run, ckpt, root, tta, decode, {"checkpoint": str(ckpt)})
         except BEVMTLError as err:  # one bad run does not stop the sweep's others
             done.append((run, " ".join(str(err).split())))
             continue
-        metrics = real_metrics(root, scores)
-        record = {
-            **metrics,
-            "checkpoint": str(ckpt),
-            "composite": str(root),
-            "tta": tta,
-            "decode": decode,
-        }
-        atomic_write_text(run / REAL_METRICS, json.dumps(record, indent=2) + "\n")
         done.append((run, metrics))
     return done
 

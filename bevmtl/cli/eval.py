@@ -41,13 +41,15 @@ import torch
 from omegaconf import DictConfig
 
 from bevmtl.checkpoint import (
+    CheckpointPaths,
     apply_decode_options,
     apply_test_time_augmentation,
+    checkpoint_paths,
     load_with_data,
     names,
     task_options,
 )
-from bevmtl.cli.common import cli_errors
+from bevmtl.cli.common import cli_errors, compose_config
 from bevmtl.config import register_resolvers
 from bevmtl.errors import ConfigError
 from bevmtl.fileio import atomic_write_text
@@ -56,6 +58,19 @@ from bevmtl.report import FrameStatsAccumulator, write_report
 log = logging.getLogger("bevmtl.eval")
 
 __all__ = ["evaluate", "main"]
+
+
+def eval_config(ckpt: CheckpointPaths, overrides: Sequence[str] = ()) -> DictConfig:
+    """``conf/eval.yaml`` composed with ``overrides`` (``compose_config``), ``ckpt_path`` set to
+    ``ckpt``: one checkpoint or a list (an ensemble). Set on the composed config rather than
+    parsed from an override, so a path may hold any character (a comma, ``=``)."""
+    from omegaconf import open_dict
+
+    paths = checkpoint_paths(ckpt)
+    cfg = compose_config("eval", list(overrides))
+    with open_dict(cfg):
+        cfg.ckpt_path = paths[0] if len(paths) == 1 else paths
+    return cfg
 
 
 def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, float]:

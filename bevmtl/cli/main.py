@@ -79,7 +79,7 @@ def _pictures(model: Any, dataset: Any, out: Path, count: int) -> list[Path]:
     return written
 
 
-def _real_composite(ckpt: str | list[str], out: Path, root: Path) -> str:
+def _real_composite(ckpt: list[str], out: Path, root: Path) -> str:
     """Evaluate ``ckpt`` (or an ensemble of several) on the real-scan composite at ``root``
     (predictions under ``out/real_composite``) and return the score table: moving point IoU and
     false positives per scan inside the checkpoint's grid."""
@@ -102,9 +102,7 @@ def run(
     ``seeds`` (two or more): train one model per seed (``out/seed_<s>``, each a whole training
     run) and evaluate, draw and score their ensemble (``bevmtl.models.ensemble``) in ``out``.
     """
-    from omegaconf import open_dict
-
-    from bevmtl.cli.eval import evaluate
+    from bevmtl.cli.eval import eval_config, evaluate
     from bevmtl.cli.train import train
 
     t0 = time.perf_counter()
@@ -123,25 +121,16 @@ def run(
             raise RuntimeError(f"training wrote no checkpoint in {folder}")
         best.append(str(fit["best_model_path"]))
     t_train = time.perf_counter() - t0
-    ckpt: str | list[str] = best[0] if len(best) == 1 else best
     data_overrides = [o for o in overrides if o.split("=")[0].lstrip("+~").startswith(DATA_KEYS)]
-    eval_cfg = compose_config(  # the grid, channels and T come from the checkpoint
-        "eval",
-        [
-            f"ckpt_path={best[0]}",
-            f"paths.output_dir={out}",
-            "split=" + str(train_cfg.data.val_split),
-            *data_overrides,
-        ],
+    eval_cfg = eval_config(  # the grid, channels and T come from the checkpoint(s)
+        best,
+        [f"paths.output_dir={out}", "split=" + str(train_cfg.data.val_split), *data_overrides],
     )
-    if len(best) > 1:
-        with open_dict(eval_cfg):
-            eval_cfg.ckpt_path = best  # an ensemble (set here: paths may hold commas)
     holder: dict[str, Any] = {}
     metrics = evaluate(eval_cfg, keep=holder)
     dataset = holder["datamodule"].datasets["test"]
     images = _pictures(holder["module"].model, dataset, out, pictures) if pictures else []
-    real = _real_composite(ckpt, out, composite) if composite is not None else None
+    real = _real_composite(best, out, composite) if composite is not None else None
     return {
         "real_composite": real,
         "metrics": metrics,

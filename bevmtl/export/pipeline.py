@@ -32,7 +32,7 @@ import tempfile
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -61,6 +61,9 @@ from bevmtl.export.runtime import Backend, OrtBackend, TorchBackend
 from bevmtl.export.target import ExportTarget, build_script
 from bevmtl.fileio import atomic_dir, atomic_path, atomic_write_text
 from bevmtl.models.multitask import MultiTaskModel
+
+if TYPE_CHECKING:
+    from bevmtl.checkpoint import CheckpointPaths
 
 __all__ = ["ExportOptions", "ExportResult", "export_checkpoint", "export_model"]
 
@@ -221,7 +224,7 @@ def export_model(
     out_dir: str | os.PathLike[str],
     target: ExportTarget | None = None,
     options: ExportOptions | None = None,
-    checkpoint: str | os.PathLike[str] | Sequence[str | os.PathLike[str]] | None = None,
+    checkpoint: CheckpointPaths | None = None,
     model_config: Mapping[str, Any] | None = None,
 ) -> ExportResult:
     """Export ``model`` for ``target`` into ``out_dir`` (see the module docstring).
@@ -671,7 +674,7 @@ def _evaluate(
 
 
 def export_checkpoint(
-    ckpt_path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+    ckpt_path: CheckpointPaths,
     datamodule: Any,
     out_dir: str | os.PathLike[str],
     target: ExportTarget | None = None,
@@ -685,8 +688,8 @@ def export_checkpoint(
         CheckpointError: not a bevmtl checkpoint, weights that do not fit its model, a model
             that is not a ``MultiTaskModel``, or data that does not match.
     """
-    from bevmtl.checkpoint import check_data, checkpoint_paths, load_model
+    from bevmtl.checkpoint import check_data, checkpoint_where, load_model
 
     model, cfg = load_model(ckpt_path, trusted=trusted_targets)
-    check_data(cfg, datamodule, f"ckpt_path={', '.join(checkpoint_paths(ckpt_path))}")
+    check_data(cfg, datamodule, checkpoint_where(ckpt_path))
     return export_model(model, datamodule, out_dir, target, options, ckpt_path, cfg.get("model"))

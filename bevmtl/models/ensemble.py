@@ -20,7 +20,7 @@ act in a task's forward pass (the motion task's ``static_without_past``).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import torch
 from torch import nn
@@ -76,9 +76,7 @@ class ModelEnsemble(MultiTaskModel):
     @property
     def tasks(self) -> nn.ModuleDict:  # type: ignore[override]
         """The first member's tasks: they decode, score and write the merged outputs."""
-        first = self.members[0]
-        assert isinstance(first, MultiTaskModel)
-        return first.tasks
+        return cast(MultiTaskModel, self.members[0]).tasks
 
     @property
     def backbone(self) -> nn.Module | None:  # type: ignore[override]
@@ -91,16 +89,12 @@ class ModelEnsemble(MultiTaskModel):
     def set_decode_options(self, options: Mapping[str, Mapping[str, Any]]) -> None:
         """Every member's (``MultiTaskModel.set_decode_options``)."""
         for member in self.members:
-            assert isinstance(member, MultiTaskModel)
-            member.set_decode_options(options)
+            cast(MultiTaskModel, member).set_decode_options(options)
 
     def _raw(
         self, bev: torch.Tensor, batch: Mapping[str, Any]
     ) -> dict[str, dict[str, torch.Tensor]]:
         """Per task, ``merge_views`` of every member's raw outputs of ``bev (B, T, C, H, W)``."""
-        views = []
-        for member in self.members:
-            assert isinstance(member, MultiTaskModel)
-            views.append(member._raw(bev, batch))
+        views = [cast(MultiTaskModel, m)._raw(bev, batch) for m in self.members]
         tasks = self.named_tasks()
         return {name: task.merge_views([v[name] for v in views]) for name, task in tasks}
