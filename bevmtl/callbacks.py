@@ -8,10 +8,15 @@ import numpy as np
 import pytorch_lightning as pl
 from pytorch_lightning.loggers import TensorBoardLogger
 
+try:  # pytorch-lightning >= 2.6
+    from pytorch_lightning.callbacks import WeightAveraging as _Averaging
+except ImportError:  # pragma: no cover - older Lightning: WeightEMA refuses to build
+    _Averaging = pl.Callback  # type: ignore[misc,assignment]
+
 from bevmtl.pictures import decode_sample, draw_tasks, outline_boxes
 from bevmtl.viz import frames_rgb, upscale
 
-__all__ = ["BEVImageLogger"]
+__all__ = ["BEVImageLogger", "WeightEMA"]
 
 
 class BEVImageLogger(pl.Callback):
@@ -74,3 +79,91 @@ class BEVImageLogger(pl.Callback):
                         writer.add_image(tag, image, trainer.global_step, dataformats="HWC")
         finally:
             model.train(was_training)
+
+
+class WeightEMA(_Averaging):
+    """An exponential moving average of the weights, from epoch ``start_epoch`` on.
+
+    Lightning's ``WeightAveraging`` keeps the average (parameters and BatchNorm buffers) beside
+    the trained weights. After every ``update_every_n_steps``-th optimizer step of epoch
+    ``start_epoch`` or later, ``average <- decay * average + (1 - decay) * weights``; the first
+    update copies the weights, so the average never holds the initialisation's. Once it holds
+    anything:
+
+    * validation runs with the average (so the monitored metric, the best checkpoint and the
+      TensorBoard pictures are the average's);
+    * every checkpoint's ``state_dict`` is the average, which is what ``bevmtl-eval``, ``-export``,
+      ``-infer`` and ``load_model`` read; the trained weights go to ``current_model_state`` and
+      the update count to ``averaging_state``, from which a resumed fit goes on exactly;
+    * when fitting ends, the module keeps the average (``test_after_fit`` tests it).
+
+    Before the first update (epochs before ``start_epoch``) validation, checkpoints and the end
+    of fit use the trained weights as they are. Lightning's ``EMAWeightAveraging`` counts its
+    start in optimizer steps, which depend on the data's size; an epoch is what a training
+    config knows.
+
+    Args:
+        decay: weight the average keeps at each update, in (0, 1); it spans about
+            ``1 / (1 - decay)`` updates (0.995: 200).
+        start_epoch: the first epoch (0-based) whose steps update the average, >= 0.
+        update_every_n_steps: update after every n-th optimizer step, >= 1.
+    """
+
+    def __init__(
+        self, decay: float = 0.995, start_epoch: int = 1, update_every_n_steps: int = 1
+    ) -> None:
+        if _Averaging is pl.Callback:
+            raise ImportError(
+                f"WeightEMA needs pytorch-lightning >= 2.6 (its WeightAveraging); found "
+                f"{pl.__version__}"
+            )
+        if not 0.0 < float(decay) < 1.0:
+            raise ValueError(f"WeightEMA: decay must lie in (0, 1), got {decay!r}")
+        if int(start_epoch) < 0 or int(update_every_n_steps) < 1:
+            raise ValueError(
+                "WeightEMA: start_epoch must be >= 0 and update_every_n_steps >= 1, got "
+                f"{start_epoch!r} and {update_every_n_steps!r}"
+            )
+        from torch.optim.swa_utils import get_ema_multi_avg_fn
+
+        super().__init__(multi_avg_fn=get_ema_multi_avg_fn(float(decay)))
+        self.decay = float(decay)
+        self.start_epoch = int(start_epoch)
+        self.update_every_n_steps = int(update_every_n_steps)
+        self._epoch = 0
+        self._swapped = False
+
+    def should_update(self, step_idx: int | None = None, epoch_idx: int | None = None) -> bool:
+        """After optimizer step ``step_idx`` (0-based) of an epoch >= ``start_epoch``."""
+        return (
+            step_idx is not None
+            and self._epoch >= self.start_epoch
+            and step_idx % self.update_every_n_steps == 0
+        )
+
+    def averaged(self) -> bool:
+        """Whether the average holds at least one update."""
+        return self._average_model is not None and int(self._average_model.n_averaged) > 0
+
+    def on_train_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._epoch = trainer.current_epoch
+
+    def on_validation_epoch_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        self._swapped = self.averaged()
+        if self._swapped:
+            self._swap_models(pl_module)
+
+    def on_validation_epoch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self._swapped:
+            self._swap_models(pl_module)
+            self._swapped = False
+
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self.averaged():
+            super().on_train_end(trainer, pl_module)
+
+    def on_save_checkpoint(
+        self, trainer: pl.Trainer, pl_module: pl.LightningModule, checkpoint: dict[str, Any]
+    ) -> None:
+        if self.averaged():
+            super().on_save_checkpoint(trainer, pl_module, checkpoint)
