@@ -23,6 +23,7 @@ from bevmtl.data.augment import (
     RandomPointDropout,
     RandomRotation,
     RandomScaling,
+    RandomTranslation,
     moving_points,
 )
 from bevmtl.data.boxes import Boxes
@@ -457,8 +458,13 @@ def _points_of(frame: Frame, instance: int) -> npt.NDArray[np.float32]:
 
 @pytest.mark.parametrize(
     "transform",
-    [RandomFlip(p=1.0), RandomRotation(max_angle_deg=40.0), RandomScaling(0.8, 1.2)],
-    ids=["flip", "rotation", "scaling"],
+    [
+        RandomFlip(p=1.0),
+        RandomRotation(max_angle_deg=40.0),
+        RandomScaling(0.8, 1.2),
+        RandomTranslation(std=(0.5, 0.5, 0.3)),
+    ],
+    ids=["flip", "rotation", "scaling", "translation"],
 )
 def test_geometric_transforms_keep_labels_and_boxes_aligned(transform: object) -> None:
     window = _window()
@@ -493,6 +499,53 @@ def test_rotation_by_hand_and_origins() -> None:
     np.testing.assert_allclose(out.boxes.boxes[0, :2], [10 * c - 3 * s, 10 * s + 3 * c], atol=1e-9)
     assert out.boxes.boxes[0, 6] == pytest.approx(0.3 + drawn)
     np.testing.assert_allclose(out.origins[2], [-2 * c, -2 * s, 0.0], atol=1e-12)
+
+
+def test_translation_by_hand_and_origins() -> None:
+    # apply() skips the probability draw: its first draws are the three normals
+    shift = np.random.default_rng(5).normal(0.0, 1.0, 3) * [0.0, 0.2, 0.15]
+    assert abs(shift[1]) > 0.01 and abs(shift[2]) > 0.01 and shift[0] == 0.0
+    window = replace(_window(), origins=np.array([[0.0, 0, 0], [-1.0, 0, 0], [-2.0, 0, 0]]))
+    out = RandomTranslation(std=(0.0, 0.2, 0.15)).apply(window, np.random.default_rng(5))
+    assert out.boxes is not None and out.origins is not None
+    np.testing.assert_allclose(out.boxes.boxes[0, :3], [10.0, 3.0 + shift[1], -0.9 + shift[2]])
+    np.testing.assert_array_equal(out.boxes.boxes[0, 3:], window.boxes.boxes[0, 3:])  # type: ignore[union-attr]
+    np.testing.assert_allclose(out.origins, window.origins + shift, atol=1e-12)  # type: ignore[operator]
+    for before, after in zip(window.frames, out.frames, strict=True):
+        np.testing.assert_allclose(after.points[:, :3], before.points[:, :3] + shift, atol=1e-6)
+        np.testing.assert_array_equal(after.points[:, 3], before.points[:, 3])  # remission kept
+    # no shift at std 0: the window as it was
+    same = RandomTranslation(std=(0.0, 0.0, 0.0)).apply(window, np.random.default_rng(5))
+    np.testing.assert_array_equal(same.frames[0].points, window.frames[0].points)
+    for bad in [(0.1, 0.1), (0.0, -0.1, 0.1), (0.0, 0.0, float("nan")), "0.1", (0, 0, "x"), 0.1]:
+        with pytest.raises(ValueError, match=r"RandomTranslation\.std"):
+            RandomTranslation(std=bad)
+    with pytest.raises(ValueError, match=r"RandomTranslation\.p"):
+        RandomTranslation(p=2.0)
+
+
+def test_translation_in_z_changes_the_height_channel_alone(synthetic_sequence: object) -> None:
+    """The sensor origins move with the points: every ray, so the visibility channels, remission
+    and density stay exactly as they were, and each occupied cell's height rises by dz."""
+    from bevmtl.data.bev import BEVEncoder
+    from bevmtl.data.semantickitti import SemanticKITTISequence, load_window
+
+    seq = SemanticKITTISequence(synthetic_sequence.path)  # type: ignore[attr-defined]
+    window = Compose([])(load_window(seq, 2, 3), np.random.default_rng(0))
+    grid = BEVGrid(x_range=(-25.6, 25.6), y_range=(-25.6, 25.6), resolution=0.4)
+    channels = ["max_height", "max_intensity", "log_density", "free_space", "vacated"]
+    encoder = BEVEncoder(grid=grid, channels=channels)
+    dz = float(np.random.default_rng(3).normal(0.0, 1.0, 3)[2] * 0.05)
+    moved = RandomTranslation(std=(0.0, 0.0, 0.05)).apply(window, np.random.default_rng(3))
+    before, after = encoder.encode_window(window).bev, encoder.encode_window(moved).bev
+    for i in range(1, len(channels)):
+        np.testing.assert_array_equal(after[:, i], before[:, i], err_msg=channels[i])
+    occupied = before[:, 2] > 0
+    assert occupied.sum() > 50 and (before[:, 3:] > 0).any()  # something to see, some free space
+    z_lo, z_hi = grid.z_range
+    np.testing.assert_allclose(
+        (after[:, 0] - before[:, 0])[occupied], dz / (z_hi - z_lo), atol=1e-5
+    )
 
 
 def test_dropout_drops_labels_with_points() -> None:

@@ -58,3 +58,38 @@ def test_carry_forward_turns_with_the_sensor(temporal_gate: ModuleType) -> None:
     out = temporal_gate.carry_forward(prev, _pose(), _pose(yaw=math.pi / 2), grid)
     # frame t (x, y) = frame t-1 (y, -x): the cell centre (2.1, -0.1) lands on (0.1, 2.1)
     assert np.argwhere(out > 0).tolist() == [[26, 15]]
+
+
+@pytest.fixture(scope="module")
+def input_shift() -> ModuleType:
+    pytest.importorskip("scipy")  # free_space_gate's, which it imports
+    path = ROOT / "scripts" / "input_shift.py"
+    spec = importlib.util.spec_from_file_location("input_shift", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.syspath_prepend(str(path.parent))
+        spec.loader.exec_module(module)
+    return module
+
+
+def test_input_shift_changes_every_scan_and_nothing_else(input_shift: ModuleType) -> None:
+    from bevmtl.data.semantickitti import Frame, Window
+
+    pts = np.array([[1.0, 2.0, -1.7, 0.2], [3.0, -1.0, 0.5, 0.9]], dtype=np.float32)
+    semantic = np.array([40, 254], dtype=np.uint16)
+    frames = tuple(Frame(pts + k, semantic, None) for k in (0.0, 1.0))
+    poses = np.stack([np.eye(4), np.eye(4)])
+    poses[1, 0, 3] = -1.0
+    window = Window("00", (1, 0), frames, poses, (False, False))
+    out = input_shift.changed(window, 0.1, 1.25)
+    for before, after in zip(window.frames, out.frames, strict=True):
+        np.testing.assert_allclose(after.points[:, :2], before.points[:, :2])
+        np.testing.assert_allclose(after.points[:, 2], before.points[:, 2] + 0.1, atol=1e-6)
+        np.testing.assert_allclose(
+            after.points[:, 3], np.minimum(before.points[:, 3] * 1.25, 1.0), atol=1e-6
+        )
+        assert after.semantic is before.semantic
+    np.testing.assert_allclose(out.frames[0].points[:, 3], [0.25, 1.0])  # 0.9 x 1.25 clipped
+    np.testing.assert_array_equal(out.poses, window.poses)
+    assert window.frames[0].points[0, 2] == np.float32(-1.7)  # the input is left as it is

@@ -54,6 +54,7 @@ __all__ = [
     "RandomPointDropout",
     "RandomRotation",
     "RandomScaling",
+    "RandomTranslation",
     "WindowTransform",
     "moving_points",
 ]
@@ -224,6 +225,51 @@ class RandomScaling(WindowTransform):
             boxes = replace(boxes, boxes=arr)
         origins = window.sensor_origins() * factor
         return replace(window, frames=_map_frames(window, scale), boxes=boxes, origins=origins)
+
+
+class RandomTranslation(WindowTransform):
+    """Shift the whole window by one random vector [m] in the LiDAR frame of scan t.
+
+    Every frame, box and sensor origin moves by the same ``d``, ``d_i ~ N(0, std_i^2)`` per axis
+    (x forward, y left, z up), so motion between the scans is unchanged while the absolute
+    position is not. A shift in z is a sensor mounted higher or lower, or a road that rises or
+    falls under the car; a network trained at one sensor height alone may read absolute heights
+    as a cue (``scripts/input_shift.py`` measures how much). A shift in x or y moves the content
+    against the grid's edges.
+
+    Args:
+        std: standard deviation [m] of the shift along x, y, z; each >= 0.
+        p: probability of shifting a window.
+    """
+
+    def __init__(self, std: Sequence[float] = (0.0, 0.0, 0.15), p: float = 1.0) -> None:
+        try:
+            values = tuple(float(v) for v in std) if not isinstance(std, str) else ()
+        except (TypeError, ValueError):
+            values = ()
+        if len(values) != 3 or not all(math.isfinite(v) and v >= 0.0 for v in values):
+            raise ValueError(
+                "RandomTranslation.std must be three finite values >= 0 (x, y, z in m), "
+                f"got {std!r}"
+            )
+        self.std = values
+        self.p = _check_probability("RandomTranslation", p)
+
+    def apply(self, window: Window, rng: np.random.Generator) -> Window:
+        shift = rng.normal(0.0, 1.0, 3) * np.asarray(self.std)  # (3,) [m]
+
+        def move(frame: Frame, k: int) -> Frame:
+            pts = frame.points.copy()
+            pts[:, :3] += shift.astype(np.float32)
+            return replace(frame, points=pts)
+
+        boxes = window.boxes
+        if boxes is not None:
+            arr = boxes.boxes.copy()
+            arr[:, :3] += shift
+            boxes = replace(boxes, boxes=arr)
+        origins = window.sensor_origins() + shift
+        return replace(window, frames=_map_frames(window, move), boxes=boxes, origins=origins)
 
 
 class RandomPointDropout(WindowTransform):

@@ -1,0 +1,108 @@
+"""How a motion model's scores move when the sensor reads the same scene a little differently:
+an analysis, not a product feature.
+
+Every scan of every window is changed before it is encoded, in its own LiDAR frame: the points
+are shifted by ``dz`` metres in z (as a sensor mounted ``dz`` lower would see them; the sensor
+origins stay where the poses put them) or their remission is scaled by ``s`` (clipped to
+[0, 1], as another unit's calibration would). A model that reads motion from the scans'
+differences scores the same; one that reads absolute heights or remission does not.
+
+Decoded as the motion task decodes (its threshold and ``seed_threshold`` hysteresis, or
+``--seed-threshold``); windows without a past (each sequence's first) are static, as
+``static_without_past`` makes them. Scored as ``bevmtl-composite score`` does with ``--points``
+(moving IoU and recall pooled over the ``--movers`` sequences, false-positive points per scan
+over every sequence, inside the encoder's grid), else in BEV cells with the moving labels of
+each sequence's first window ignored.
+
+    .venv/bin/python scripts/input_shift.py CKPT data/real_composite \\
+        00,01,02,03,04,05,06,07 --points --movers 00,01,02,03 --dz 0,0.1,-0.1 --remission 1
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import numpy.typing as npt
+import torch
+from free_space_gate import analysis_arguments, load_for_analysis  # scripts/, beside this one
+
+from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
+from bevmtl.data.semantickitti import SemanticKITTISequence, Window, load_window
+from bevmtl.tasks.motion import grow_from_seeds
+
+
+def changed(window: Window, dz: float, remission: float) -> Window:
+    """``window`` with every scan's points shifted by ``dz`` [m] in z of its own LiDAR frame and
+    their remission scaled by ``remission`` (then clipped to [0, 1]); poses, labels unchanged."""
+    frames = []
+    for frame in window.frames:
+        pts = frame.points.copy()  # (N, 4) float32: x, y, z [m], remission
+        pts[:, 2] += np.float32(dz)
+        pts[:, 3] = np.clip(pts[:, 3] * np.float32(remission), 0.0, 1.0)
+        frames.append(replace(frame, points=pts))
+    return replace(window, frames=tuple(frames))
+
+
+def main() -> None:
+    p = analysis_arguments(__doc__.split("\n\n")[0])
+    p.add_argument("--dz", default="0,0.1,-0.1", help="z shifts [m], comma-separated")
+    p.add_argument("--remission", default="1", help="remission scales, comma-separated")
+    args = p.parse_args()
+    model, cfg, _, encoder = load_for_analysis(args.ckpt, args.tta, args.seed_threshold)
+    task = model.tasks["motion"]
+    threshold, seed = float(task.threshold), float(task.seed_threshold)
+    num_frames = int(cfg.get("data", {}).get("num_frames", 3))
+    label_map = MotionLabelMap.default()
+    movers = set(args.movers.split(",")) if args.movers else None
+    changes = [
+        (float(dz), float(s)) for dz in args.dz.split(",") for s in args.remission.split(",")
+    ]
+    unit = "points" if args.points else "cells"
+    print(f"threshold {threshold:g}, seed threshold {seed:g}")
+    print(f"| z shift [m] | remission scale | moving IoU | recall | FP {unit} per scan |")
+    print("|---|---|---|---|---|")
+    for dz, scale in changes:
+        tp = fp = fn = fp_all = scans = 0
+        for name in args.sequences.split(","):
+            seq = SemanticKITTISequence(args.root / "sequences" / name)
+            for t in range(len(seq)):
+                window = changed(load_window(seq, t, num_frames), dz, scale)
+                enc = encoder.encode_window(window, label_map)
+                with torch.no_grad():
+                    logits = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]["logits"]
+                prob: npt.NDArray[np.float32] = torch.softmax(logits.float(), 1)[0, 1].numpy()
+                if all(window.padded[1:]):  # no past: static
+                    prob = np.zeros_like(prob)
+                region = torch.from_numpy(prob > threshold)[None]
+                seeds = torch.from_numpy(prob > max(seed, threshold))[None]
+                moving = grow_from_seeds(seeds, region)[0].numpy().reshape(-1)
+                semantic = window.frames[0].semantic
+                assert semantic is not None and enc.motion is not None, f"{name}: no labels"
+                if args.points:
+                    motion = label_map.motion(semantic)
+                    pred = np.zeros(len(motion), dtype=bool)
+                    inside = enc.cells >= 0
+                    pred[inside] = moving[enc.cells[inside]]
+                else:
+                    motion = enc.motion.reshape(-1).copy()
+                    if t == 0:
+                        motion[motion == MOVING] = IGNORE
+                    pred = moving
+                truth, labelled = motion == MOVING, motion != IGNORE
+                false = int(np.count_nonzero(pred & ~truth & labelled))
+                fp_all += false
+                scans += 1
+                if movers is None or name in movers:
+                    tp += int(np.count_nonzero(pred & truth & labelled))
+                    fp += false
+                    fn += int(np.count_nonzero(~pred & truth & labelled))
+        print(
+            f"| {dz:+g} | {scale:g} | {tp / max(tp + fp + fn, 1):.3f} |"
+            f" {tp / max(tp + fn, 1):.3f} | {fp_all / max(scans, 1):.1f} |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
