@@ -363,6 +363,22 @@ def compose_cfg() -> ComposeConfig:
     return _compose_config
 
 
+def _evaluate_tiny(root: Path, ckpt: Path, out: Path) -> dict[str, Any]:
+    from bevmtl.cli.eval import evaluate
+
+    cfg = _compose_config(
+        "eval", [f"data.root={root}", *TINY_TRAIN[:6], f"ckpt_path={ckpt}", "split=val"], out
+    )
+    return dict(evaluate(cfg))
+
+
+@pytest.fixture(scope="session")
+def evaluate_tiny() -> Callable[[Path, Path, Path], dict[str, Any]]:
+    """``evaluate_tiny(root, ckpt, out)``: ``bevmtl-eval`` of ``ckpt`` on ``root``'s validation
+    split with the tiny training's data overrides, into ``out``; its figures."""
+    return _evaluate_tiny
+
+
 @pytest.fixture(scope="session")
 def train_cfg() -> Callable[..., DictConfig]:
     """``train_cfg(root, out, *extra)``: ``conf/train.yaml`` with ``data.root=root``, the

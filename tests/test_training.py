@@ -75,9 +75,8 @@ def test_fast_dev_run_through_hydra(tiny_root: Path, tmp_path: Path, train_cfg: 
 
 
 def test_train_eval_resume_and_weights_only(
-    tiny_root: Path, tmp_path: Path, compose_cfg: Any, train_cfg: Any, tiny_overrides: list[str]
+    tiny_root: Path, tmp_path: Path, train_cfg: Any, evaluate_tiny: Any
 ) -> None:
-    from bevmtl.cli.eval import evaluate
     from bevmtl.cli.train import train
 
     out = tmp_path / "run"
@@ -96,12 +95,7 @@ def test_train_eval_resume_and_weights_only(
 
     # Evaluating the last checkpoint on the validation split reproduces the last epoch's figures
     # (the loss is continuous, so agreement to 1e-5 means the same weights, data and metric).
-    ev = compose_cfg(
-        "eval",
-        [f"data.root={tiny_root}", *tiny_overrides[:6], f"ckpt_path={ckpt}", "split=val"],
-        tmp_path / "eval",
-    )
-    scores = evaluate(ev)
+    scores = evaluate_tiny(tiny_root, ckpt, tmp_path / "eval")
     assert scores["val/motion/loss"] == pytest.approx(metrics["val/motion/loss"], rel=1e-5)
     assert scores["val/motion/bev_iou"] == pytest.approx(metrics["val/motion/bev_iou"], abs=1e-6)
     assert Path(metrics["best_model_path"]).exists()

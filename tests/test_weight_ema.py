@@ -132,10 +132,9 @@ def test_refusals(kwargs: dict[str, Any], match: str) -> None:
 
 
 def test_a_run_with_callbacks_ema_validates_and_saves_the_average(
-    tiny_root: Path, tmp_path: Path, compose_cfg: Any, train_cfg: Any, tiny_overrides: list[str]
+    tiny_root: Path, tmp_path: Path, train_cfg: Any, evaluate_tiny: Any
 ) -> None:
     from bevmtl.checkpoint import load_model
-    from bevmtl.cli.eval import evaluate
     from bevmtl.cli.train import train
 
     out = tmp_path / "run"
@@ -162,10 +161,5 @@ def test_a_run_with_callbacks_ema_validates_and_saves_the_average(
     key = next(k for k in average if average[k].is_floating_point())
     assert torch.equal(model.state_dict()[key.removeprefix("model.")], average[key])
     # the last validation ran with the average that was saved: bevmtl-eval reproduces it
-    ev = compose_cfg(
-        "eval",
-        [f"data.root={tiny_root}", *tiny_overrides[:6], f"ckpt_path={ckpt}", "split=val"],
-        tmp_path / "eval",
-    )
-    scores = evaluate(ev)
+    scores = evaluate_tiny(tiny_root, ckpt, tmp_path / "eval")
     assert scores["val/motion/loss"] == pytest.approx(metrics["val/motion/loss"], rel=1e-5)
