@@ -90,8 +90,9 @@ class WeightEMA(_Averaging):
     update copies the weights, so the average never holds the initialisation's. Once it holds
     anything:
 
-    * validation runs with the average (so the monitored metric, the best checkpoint and the
-      TensorBoard pictures are the average's);
+    * validation runs with the average (so the monitored metric and the best checkpoint are the
+      average's, and so are the pictures of a ``BEVImageLogger`` listed before this callback, as
+      ``callbacks=[default,ema]`` lists it);
     * every checkpoint's ``state_dict`` is the average, which is what ``bevmtl-eval``, ``-export``,
       ``-infer`` and ``load_model`` read; the trained weights go to ``current_model_state`` and
       the update count to ``averaging_state``, from which a resumed fit goes on exactly;
