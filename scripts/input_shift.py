@@ -7,12 +7,12 @@ origins stay where the poses put them) or their remission is scaled by ``s`` (cl
 [0, 1], as another unit's calibration would). A model that reads motion from the scans'
 differences scores the same; one that reads absolute heights or remission does not.
 
-Decoded as the motion task decodes (its threshold and ``seed_threshold`` hysteresis, or
-``--seed-threshold``); windows without a past (each sequence's first) are static, as
-``static_without_past`` makes them. Scored as ``bevmtl-composite score`` does with ``--points``
-(moving IoU and recall pooled over the ``--movers`` sequences, false-positive points per scan
-over every sequence, inside the encoder's grid), else in BEV cells with the moving labels of
-each sequence's first window ignored.
+Decoded by the motion task itself (``Task.decode``: its threshold and ``seed_threshold``
+hysteresis, or ``--seed-threshold``; windows without a past are static, as the task's forward
+makes them with ``static_without_past``). Scored as ``bevmtl-composite score`` does with
+``--points`` (moving IoU and recall pooled over the ``--movers`` sequences, false-positive
+points per scan over every sequence, inside the encoder's grid), else in BEV cells with the
+moving labels of each sequence's first window ignored.
 
     .venv/bin/python scripts/input_shift.py CKPT data/real_composite \\
         00,01,02,03,04,05,06,07 --points --movers 00,01,02,03 --dz 0,0.1,-0.1 --remission 1
@@ -23,25 +23,26 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-import numpy.typing as npt
 import torch
 from free_space_gate import analysis_arguments, load_for_analysis  # scripts/, beside this one
 
 from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
-from bevmtl.data.semantickitti import SemanticKITTISequence, Window, load_window
-from bevmtl.tasks.motion import grow_from_seeds
+from bevmtl.data.semantickitti import Frame, SemanticKITTISequence, Window, load_window
 
 
 def changed(window: Window, dz: float, remission: float) -> Window:
     """``window`` with every scan's points shifted by ``dz`` [m] in z of its own LiDAR frame and
-    their remission scaled by ``remission`` (then clipped to [0, 1]); poses, labels unchanged."""
-    frames = []
+    their remission scaled by ``remission`` (then clipped to [0, 1]); poses, labels unchanged.
+    A padded slot stays the same object as the scan it repeats, as every loader builds it (the
+    encoder reuses its raster, and the task's ``static_without_past`` compares them)."""
+    done: dict[int, Frame] = {}
     for frame in window.frames:
-        pts = frame.points.copy()  # (N, 4) float32: x, y, z [m], remission
-        pts[:, 2] += np.float32(dz)
-        pts[:, 3] = np.clip(pts[:, 3] * np.float32(remission), 0.0, 1.0)
-        frames.append(replace(frame, points=pts))
-    return replace(window, frames=tuple(frames))
+        if id(frame) not in done:
+            pts = frame.points.copy()  # (N, 4) float32: x, y, z [m], remission
+            pts[:, 2] += np.float32(dz)
+            pts[:, 3] = np.clip(pts[:, 3] * np.float32(remission), 0.0, 1.0)
+            done[id(frame)] = replace(frame, points=pts)
+    return replace(window, frames=tuple(done[id(frame)] for frame in window.frames))
 
 
 def main() -> None:
@@ -51,7 +52,6 @@ def main() -> None:
     args = p.parse_args()
     model, cfg, _, encoder = load_for_analysis(args.ckpt, args.tta, args.seed_threshold)
     task = model.tasks["motion"]
-    threshold, seed = float(task.threshold), float(task.seed_threshold)
     num_frames = int(cfg.get("data", {}).get("num_frames", 3))
     label_map = MotionLabelMap.default()
     movers = set(args.movers.split(",")) if args.movers else None
@@ -59,7 +59,7 @@ def main() -> None:
         (float(dz), float(s)) for dz in args.dz.split(",") for s in args.remission.split(",")
     ]
     unit = "points" if args.points else "cells"
-    print(f"threshold {threshold:g}, seed threshold {seed:g}")
+    print(f"threshold {task.threshold:g}, seed threshold {task.seed_threshold:g}")
     print(f"| z shift [m] | remission scale | moving IoU | recall | FP {unit} per scan |")
     print("|---|---|---|---|---|")
     for dz, scale in changes:
@@ -69,14 +69,9 @@ def main() -> None:
             for t in range(len(seq)):
                 window = changed(load_window(seq, t, num_frames), dz, scale)
                 enc = encoder.encode_window(window, label_map)
-                with torch.no_grad():
-                    logits = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]["logits"]
-                prob: npt.NDArray[np.float32] = torch.softmax(logits.float(), 1)[0, 1].numpy()
-                if all(window.padded[1:]):  # no past: static
-                    prob = np.zeros_like(prob)
-                region = torch.from_numpy(prob > threshold)[None]
-                seeds = torch.from_numpy(prob > max(seed, threshold))[None]
-                moving = grow_from_seeds(seeds, region)[0].numpy().reshape(-1)
+                with torch.no_grad():  # the forward makes a window without a past static
+                    raw = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]
+                moving = task.decode(raw)["moving"][0].numpy().reshape(-1)
                 semantic = window.frames[0].semantic
                 assert semantic is not None and enc.motion is not None, f"{name}: no labels"
                 if args.points:

@@ -93,3 +93,7 @@ def test_input_shift_changes_every_scan_and_nothing_else(input_shift: ModuleType
     np.testing.assert_allclose(out.frames[0].points[:, 3], [0.25, 1.0])  # 0.9 x 1.25 clipped
     np.testing.assert_array_equal(out.poses, window.poses)
     assert window.frames[0].points[0, 2] == np.float32(-1.7)  # the input is left as it is
+    # a padded slot (sequence start) stays the same object as the scan it repeats
+    padded = Window("00", (0, 0), (frames[0], frames[0]), poses, (False, True))
+    out = input_shift.changed(padded, 0.1, 1.0)
+    assert out.frames[1] is out.frames[0] and out.frames[0] is not frames[0]
