@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -44,13 +45,103 @@ import torch
 from scipy import ndimage
 
 from bevmtl.checkpoint import grid_from_config, load_model
-from bevmtl.data.bev import BEVEncoder
+from bevmtl.data.bev import BEVEncoder, EncodedWindow
 from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
 from bevmtl.data.motion import compensate, relative_transform
 from bevmtl.data.semantickitti import SemanticKITTISequence, Window, load_window
 from bevmtl.data.visibility import RangeImage
 from bevmtl.geometry import BEVGrid
 from bevmtl.models.multitask import TEST_TIME_AUGMENTATIONS
+
+
+@dataclass
+class Tally:
+    """Moving-class counts pooled as ``bevmtl-composite score`` pools them: true positives,
+    false positives and false negatives over the windows of the sequences the IoU is over
+    (``--movers``; every sequence without it), false positives and windows over every one."""
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    fp_all: int = 0
+    windows: int = 0
+
+    def add(self, pred: np.ndarray, target: Targets, pooled: bool) -> None:
+        """Count one window: ``pred`` (what ``target.predicted`` gives) against its labels;
+        ``pooled``: the window's sequence is one the IoU is over."""
+        false = int(np.count_nonzero(pred & ~target.truth & target.labelled))
+        self.fp_all += false
+        self.windows += 1
+        if pooled:
+            self.tp += int(np.count_nonzero(pred & target.truth & target.labelled))
+            self.fp += false
+            self.fn += int(np.count_nonzero(~pred & target.truth & target.labelled))
+
+    @property
+    def iou(self) -> float:
+        return self.tp / max(self.tp + self.fp + self.fn, 1)
+
+    @property
+    def recall(self) -> float:
+        return self.tp / max(self.tp + self.fn, 1)
+
+    @property
+    def fp_per_scan(self) -> float:
+        return self.fp_all / max(self.windows, 1)
+
+    def cells(self) -> str:
+        """``| IoU | recall | FP per scan |``, the tail of every table row here."""
+        return f" {self.iou:.3f} | {self.recall:.3f} | {self.fp_per_scan:.1f} |"
+
+
+@dataclass(frozen=True)
+class Targets:
+    """What one window's prediction is scored against: per point of frame t (``cells``: each
+    point's flat cell, -1 outside the grid, where it is predicted static) or, with ``cells``
+    None, per BEV cell of frame t's grid. ``truth`` and ``labelled``: ``(M,)`` bool, moving and
+    not ignored, ``M`` points or ``H * W`` cells."""
+
+    truth: np.ndarray
+    labelled: np.ndarray
+    cells: np.ndarray | None
+
+    @classmethod
+    def of(
+        cls,
+        window: Window,
+        enc: EncodedWindow,
+        label_map: MotionLabelMap,
+        where: str,
+        points: bool,
+        ignore_moving: bool = False,
+    ) -> Targets:
+        """Frame t's labels of ``window`` (encoded as ``enc``; ``where`` names it in the error
+        if it has none): its points' motion labels with ``points``, else the BEV motion
+        labels, whose moving cells ``ignore_moving`` ignores (a sequence's first window, as
+        the synthetic default's ``unseen_motion_splits``)."""
+        semantic = window.frames[0].semantic
+        if semantic is None or enc.motion is None:
+            raise SystemExit(f"{where}: no labels to score against")
+        if points:
+            motion = label_map.motion(semantic)
+            cells = enc.cells
+        else:
+            motion = enc.motion.reshape(-1).copy()
+            if ignore_moving:
+                motion[motion == MOVING] = IGNORE
+            cells = None
+        return cls(motion == MOVING, motion != IGNORE, cells)
+
+    def predicted(self, moving: np.ndarray) -> np.ndarray:
+        """``moving`` ``(H, W)`` bool cells as ``(M,)``: per point (static outside the grid)
+        or the cells themselves."""
+        flat = moving.reshape(-1)
+        if self.cells is None:
+            return flat
+        pred = np.zeros(len(self.cells), dtype=bool)
+        inside = self.cells >= 0
+        pred[inside] = flat[self.cells[inside]]
+        return pred
 
 
 def evidence_counts(
@@ -152,7 +243,9 @@ def analysis_arguments(description: str) -> argparse.ArgumentParser:
     """The arguments of every analysis script here: a checkpoint, a dataset root and its
     sequences, points or cells, the sequences the IoU is over, test-time augmentation."""
     p = argparse.ArgumentParser(description=description)
-    p.add_argument("ckpt", type=Path)
+    p.add_argument(
+        "ckpt", type=Path, nargs="+", help="a checkpoint; several: their ensemble (mean of softmax)"
+    )
     p.add_argument("root", type=Path, help="dataset root holding sequences/NN")
     p.add_argument("sequences", help="comma-separated sequence names")
     p.add_argument("--points", action="store_true", help="score points, not BEV cells")
@@ -171,18 +264,19 @@ def analysis_arguments(description: str) -> argparse.ArgumentParser:
 
 
 def load_for_analysis(
-    ckpt: Path, tta: str, seed_threshold: float | None = None
+    ckpts: list[Path], tta: str, seed_threshold: float | None = None
 ) -> tuple[Any, dict[str, Any], BEVGrid, BEVEncoder]:
-    """``(model in eval mode with tta set, stored config, grid, encoder)`` of a checkpoint: the
+    """``(model in eval mode with tta set, stored config, grid, encoder)`` of a checkpoint, or
+    of several as their ensemble (``load_model``: trained alike, decoded as the first): the
     grid, channels and label rule it was trained with, as ``bevmtl-eval`` uses them, and its
     motion task's ``seed_threshold`` unless one is given; one torch thread (the windows come
     one at a time)."""
     torch.set_num_threads(1)
-    model, cfg = load_model(ckpt)
+    model, cfg = load_model(ckpts if len(ckpts) > 1 else ckpts[0])
     model.eval()
     if seed_threshold is not None:
         model.set_decode_options({"motion": {"seed_threshold": seed_threshold}})
-    grid = grid_from_config(cfg, str(ckpt))
+    grid = grid_from_config(cfg, str(ckpts[0]))
     model.set_test_time_augmentation(tta, grid)
     data = cfg.get("data", {})
     encoder = BEVEncoder(
@@ -203,7 +297,7 @@ def main() -> None:
     p.add_argument("--instances", action="store_true", help="moving objects without evidence")
     args = p.parse_args()
     if args.instances:
-        grid = grid_from_config(load_model(args.ckpt)[1], str(args.ckpt))
+        grid = grid_from_config(load_model(args.ckpt[0])[1], str(args.ckpt[0]))
         rows = []
         for name in args.sequences.split(","):
             seq = SemanticKITTISequence(args.root / "sequences" / name)
@@ -219,10 +313,10 @@ def main() -> None:
     thresholds = [float(t) for t in args.thresholds.split(",")]
     movers = set(args.movers.split(",")) if args.movers else None
     task = model.tasks["motion"]
-    # (threshold, kind, k, tau) -> [TP, FP, FN, FP, windows]: FP over every window, the rest
-    # over the --movers sequences (the twins hold the background's own road user, whose
-    # points the IoU leaves to the sequences it is pooled over, as bevmtl-composite does)
-    tally: dict[tuple[float, str, int, float], list[int]] = defaultdict(lambda: [0, 0, 0, 0, 0])
+    # (threshold, kind, k, tau) -> counts; false positives over every window, the rest over
+    # the --movers sequences (the twins hold the background's own road user, whose points the
+    # IoU leaves to the sequences it is pooled over, as bevmtl-composite does)
+    tally: dict[tuple[float, str, int, float], Tally] = defaultdict(Tally)
     for name in args.sequences.split(","):
         seq = SemanticKITTISequence(args.root / "sequences" / name)
         for t in range(len(seq)):
@@ -230,8 +324,7 @@ def main() -> None:
             enc = encoder.encode_window(window, label_map)
             with torch.no_grad():
                 raw = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]
-            semantic = window.frames[0].semantic
-            assert semantic is not None and enc.motion is not None, f"{name}: no labels"
+            target = Targets.of(window, enc, label_map, f"{name} window {t}", args.points)
             counts = evidence_counts(window, grid, enc.cells) if len(taus) > 1 else {}
             for thr in thresholds:
                 task.set_decode_options({"threshold": thr})
@@ -244,35 +337,16 @@ def main() -> None:
                 for kind, k, ev in gates:
                     for tau in taus:
                         kept = moving & (ev >= tau) if tau > 0 else moving
-                        if args.points:
-                            motion = label_map.motion(semantic)
-                            pred = np.zeros(len(motion), dtype=bool)
-                            ok_cells = enc.cells >= 0
-                            pred[ok_cells] = kept.reshape(-1)[enc.cells[ok_cells]]
-                            truth, labelled = motion == MOVING, motion != IGNORE
-                        else:
-                            pred, truth = kept.reshape(-1), enc.motion.reshape(-1) == 1
-                            labelled = enc.motion.reshape(-1) != IGNORE
-                        row = tally[(thr, kind, k, tau)]
-                        fp = int(np.count_nonzero(pred & ~truth & labelled))
-                        row[1] += fp
-                        row[4] += 1
-                        if movers is None or name in movers:  # IoU and recall: these only
-                            row[0] += int(np.count_nonzero(pred & truth & labelled))
-                            row[2] += int(np.count_nonzero(~pred & truth & labelled))
-                            row[3] += fp
+                        pooled = movers is None or name in movers
+                        tally[(thr, kind, k, tau)].add(target.predicted(kept), target, pooled)
     unit = "points" if args.points else "cells"
     print(f"| threshold | evidence | window k | tau | moving IoU | recall | FP {unit} per scan |")
     print("|---|---|---|---|---|---|---|")
-    for (thr, kind, k, tau), (tp, fp, fn, fp_movers, scans) in sorted(tally.items()):
+    for (thr, kind, k, tau), counted in sorted(tally.items()):
         if tau == 0 and (kind, k) != ("one-way", windows[0]):
             continue  # the ungated row once per threshold
         label = "none (ungated)" if tau == 0 else kind
-        iou = tp / max(tp + fp_movers + fn, 1)
-        print(
-            f"| {thr:g} | {label} | {k if tau else '-'} | {tau:g} | {iou:.3f} |"
-            f" {tp / max(tp + fn, 1):.3f} | {fp / max(scans, 1):.1f} |"
-        )
+        print(f"| {thr:g} | {label} | {k if tau else '-'} | {tau:g} |" + counted.cells())
 
 
 if __name__ == "__main__":

@@ -24,9 +24,14 @@ from dataclasses import replace
 
 import numpy as np
 import torch
-from free_space_gate import analysis_arguments, load_for_analysis  # scripts/, beside this one
+from free_space_gate import (  # scripts/, beside this one
+    Tally,
+    Targets,
+    analysis_arguments,
+    load_for_analysis,
+)
 
-from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
+from bevmtl.data.labels import MotionLabelMap
 from bevmtl.data.semantickitti import Frame, SemanticKITTISequence, Window, load_window
 
 
@@ -63,7 +68,7 @@ def main() -> None:
     print(f"| z shift [m] | remission scale | moving IoU | recall | FP {unit} per scan |")
     print("|---|---|---|---|---|")
     for dz, scale in changes:
-        tp = fp = fn = fp_all = scans = 0
+        counted = Tally()
         for name in args.sequences.split(","):
             seq = SemanticKITTISequence(args.root / "sequences" / name)
             for t in range(len(seq)):
@@ -71,32 +76,11 @@ def main() -> None:
                 enc = encoder.encode_window(window, label_map)
                 with torch.no_grad():  # the forward makes a window without a past static
                     raw = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]
-                moving = task.decode(raw)["moving"][0].numpy().reshape(-1)
-                semantic = window.frames[0].semantic
-                assert semantic is not None and enc.motion is not None, f"{name}: no labels"
-                if args.points:
-                    motion = label_map.motion(semantic)
-                    pred = np.zeros(len(motion), dtype=bool)
-                    inside = enc.cells >= 0
-                    pred[inside] = moving[enc.cells[inside]]
-                else:
-                    motion = enc.motion.reshape(-1).copy()
-                    if t == 0:
-                        motion[motion == MOVING] = IGNORE
-                    pred = moving
-                truth, labelled = motion == MOVING, motion != IGNORE
-                false = int(np.count_nonzero(pred & ~truth & labelled))
-                fp_all += false
-                scans += 1
-                if movers is None or name in movers:
-                    tp += int(np.count_nonzero(pred & truth & labelled))
-                    fp += false
-                    fn += int(np.count_nonzero(~pred & truth & labelled))
-        print(
-            f"| {dz:+g} | {scale:g} | {tp / max(tp + fp + fn, 1):.3f} |"
-            f" {tp / max(tp + fn, 1):.3f} | {fp_all / max(scans, 1):.1f} |",
-            flush=True,
-        )
+                moving = task.decode(raw)["moving"][0].numpy()
+                where = f"{name} window {t}"
+                target = Targets.of(window, enc, label_map, where, args.points, t == 0)
+                counted.add(target.predicted(moving), target, movers is None or name in movers)
+        print(f"| {dz:+g} | {scale:g} |" + counted.cells(), flush=True)
 
 
 if __name__ == "__main__":

@@ -33,10 +33,15 @@ from collections import defaultdict
 import numpy as np
 import numpy.typing as npt
 import torch
-from free_space_gate import analysis_arguments, load_for_analysis  # scripts/, beside this one
+from free_space_gate import (  # scripts/, beside this one
+    Tally,
+    Targets,
+    analysis_arguments,
+    load_for_analysis,
+)
 from scipy import ndimage
 
-from bevmtl.data.labels import IGNORE, MOVING, MotionLabelMap
+from bevmtl.data.labels import MotionLabelMap
 from bevmtl.data.motion import relative_transform
 from bevmtl.data.semantickitti import SemanticKITTISequence, load_window
 from bevmtl.geometry import BEVGrid
@@ -79,8 +84,8 @@ def main() -> None:
     ks = [int(k) for k in args.windows.split(",")]
     thresholds = [float(t) for t in args.thresholds.split(",")]
     movers = set(args.movers.split(",")) if args.movers else None
-    # (threshold, k) -> [TP, FP over the --movers sequences, FN, FP over all, windows]
-    tally: dict[tuple[float, int], list[int]] = defaultdict(lambda: [0, 0, 0, 0, 0])
+    # (threshold, k) -> counts; false positives over every window, the rest over --movers
+    tally: dict[tuple[float, int], Tally] = defaultdict(Tally)
     for name in args.sequences.split(","):
         seq = SemanticKITTISequence(args.root / "sequences" / name)
         previous: tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]] | None = None
@@ -93,16 +98,8 @@ def main() -> None:
             pose = np.asarray(window.poses[0], dtype=np.float64)
             carried = None if previous is None or t < 2 else carry_forward(*previous, pose, grid)
             previous = (prob, pose)
-            semantic = window.frames[0].semantic
-            assert semantic is not None and enc.motion is not None, f"{name}: no labels"
-            if args.points:
-                motion = label_map.motion(semantic)
-                ok_cells = enc.cells >= 0
-            else:
-                motion = enc.motion.reshape(-1).copy()
-                if t == 0:
-                    motion[motion == MOVING] = IGNORE
-            truth, labelled = motion == MOVING, motion != IGNORE
+            where = f"{name} window {t}"
+            target = Targets.of(window, enc, label_map, where, args.points, ignore_moving=t == 0)
             for k in ks:
                 widened = None
                 if k > 0 and carried is not None:
@@ -113,33 +110,18 @@ def main() -> None:
                         if widened is not None:
                             seeds &= widened > thr
                         region = torch.from_numpy(prob > thr)[None]
-                        grown = grow_from_seeds(torch.from_numpy(seeds)[None], region)
-                        moving = grown[0].numpy().reshape(-1)
+                        moving = grow_from_seeds(torch.from_numpy(seeds)[None], region)[0].numpy()
                     else:
                         gated = prob if widened is None else np.minimum(prob, widened)
-                        moving = (gated > thr).reshape(-1)
-                    if args.points:
-                        pred = np.zeros(len(motion), dtype=bool)
-                        pred[ok_cells] = moving[enc.cells[ok_cells]]
-                    else:
-                        pred = moving
-                    row = tally[(thr, k)]
-                    fp = int(np.count_nonzero(pred & ~truth & labelled))
-                    row[3] += fp
-                    row[4] += 1
-                    if movers is None or name in movers:
-                        row[0] += int(np.count_nonzero(pred & truth & labelled))
-                        row[1] += fp
-                        row[2] += int(np.count_nonzero(~pred & truth & labelled))
+                        moving = gated > thr
+                    pooled = movers is None or name in movers
+                    tally[(thr, k)].add(target.predicted(moving), target, pooled)
     unit = "points" if args.points else "cells"
     print(f"seed threshold {seed:g}" + (" (hysteresis where above the threshold)" if seed else ""))
     print(f"| threshold | k (cells) | moving IoU | recall | FP {unit} per scan |")
     print("|---|---|---|---|---|")
-    for (thr, k), (tp, fp, fn, fp_all, scans) in sorted(tally.items()):
-        print(
-            f"| {thr:g} | {k if k else 'none'} | {tp / max(tp + fp + fn, 1):.3f} |"
-            f" {tp / max(tp + fn, 1):.3f} | {fp_all / max(scans, 1):.1f} |"
-        )
+    for (thr, k), counted in sorted(tally.items()):
+        print(f"| {thr:g} | {k if k else 'none'} |" + counted.cells())
 
 
 if __name__ == "__main__":

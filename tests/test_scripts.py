@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -15,17 +16,86 @@ from bevmtl.geometry import BEVGrid
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module")
-def temporal_gate() -> ModuleType:
-    pytest.importorskip("scipy")  # the script's maximum filter; not a bevmtl dependency
-    path = ROOT / "scripts" / "temporal_gate.py"
-    spec = importlib.util.spec_from_file_location("temporal_gate", path)
+def _load_script(name: str) -> ModuleType:
+    """``scripts/NAME.py`` as a module; each imports ``free_space_gate`` beside it, whose
+    scipy (connected components, maximum filter) is not a bevmtl dependency."""
+    pytest.importorskip("scipy")
+    path = ROOT / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     with pytest.MonkeyPatch.context() as mp:
-        mp.syspath_prepend(str(path.parent))  # it imports free_space_gate beside it
+        mp.syspath_prepend(str(path.parent))
+        mp.setitem(sys.modules, name, module)  # its dataclasses look their module up
         spec.loader.exec_module(module)
     return module
+
+
+@pytest.fixture(scope="module")
+def temporal_gate() -> ModuleType:
+    return _load_script("temporal_gate")
+
+
+@pytest.fixture(scope="module")
+def free_space_gate() -> ModuleType:
+    return _load_script("free_space_gate")
+
+
+def test_tally_pools_as_the_composite_score(free_space_gate: ModuleType) -> None:
+    """Five points of a scored window on a 2 x 2 grid, then a window of a sequence the IoU is
+    not over: its false positives count per scan, nothing else of it does."""
+    fsg = free_space_gate
+    target = fsg.Targets(
+        truth=np.array([1, 1, 0, 0, 0], dtype=bool),  # two moving points ...
+        labelled=np.array([1, 1, 1, 1, 0], dtype=bool),  # ... the last one ignored
+        cells=np.array([0, 1, 2, -1, 3]),  # the fourth outside the grid
+    )
+    moving = np.array([[True, False], [True, True]])  # flat cells 0, 2, 3
+    pred = target.predicted(moving)
+    assert pred.tolist() == [True, False, True, False, True]  # outside: static
+    tally = fsg.Tally()
+    tally.add(pred, target, pooled=True)  # TP point 0, FN point 1, FP point 2; 4 ignored
+    assert (tally.tp, tally.fp, tally.fn, tally.fp_all, tally.windows) == (1, 1, 1, 1, 1)
+    twin = fsg.Targets(np.zeros(3, dtype=bool), np.ones(3, dtype=bool), np.array([0, 2, 1]))
+    tally.add(twin.predicted(moving), twin, pooled=False)  # FP on cells 0 and 2 only
+    assert (tally.tp, tally.fp, tally.fn, tally.fp_all, tally.windows) == (1, 1, 1, 3, 2)
+    assert tally.iou == pytest.approx(1 / 3) and tally.recall == pytest.approx(0.5)
+    assert tally.fp_per_scan == pytest.approx(1.5)
+    assert tally.cells() == " 0.333 | 0.500 | 1.5 |"
+    assert fsg.Tally().cells() == " 0.000 | 0.000 | 0.0 |"  # nothing counted: no division
+
+
+def test_targets_of_points_and_of_cells(free_space_gate: ModuleType) -> None:
+    from bevmtl.data.bev import EncodedWindow
+    from bevmtl.data.labels import MotionLabelMap
+    from bevmtl.data.semantickitti import Frame, Window
+
+    fsg = free_space_gate
+    label_map = MotionLabelMap.default()
+    pts = np.zeros((3, 4), dtype=np.float32)
+    semantic = np.array([254, 40, 0], dtype=np.uint16)  # moving person, road, unlabelled
+    window = Window("00", (0,), (Frame(pts, semantic, None),), np.eye(4)[None], (False,))
+    bev_motion = np.array([[1, 0], [255, 1]], dtype=np.uint8)
+    enc = EncodedWindow(
+        np.zeros((1, 1, 2, 2), np.float32), bev_motion, np.array([3, 0, -1]), None, (False,)
+    )
+    points = fsg.Targets.of(window, enc, label_map, "00 window 0", points=True)
+    assert points.truth.tolist() == [True, False, False]
+    assert points.labelled.tolist() == [True, True, False]
+    assert points.predicted(np.array([[False, False], [False, True]])).tolist() == [
+        True,
+        False,
+        False,
+    ]
+    cells = fsg.Targets.of(window, enc, label_map, "00 window 0", points=False)
+    assert cells.truth.tolist() == [True, False, False, True] and cells.cells is None
+    assert cells.labelled.tolist() == [True, True, False, True]
+    first = fsg.Targets.of(window, enc, label_map, "00 window 0", False, ignore_moving=True)
+    assert first.labelled.tolist() == [False, True, False, False]  # moving cells ignored
+    assert bev_motion[0, 0] == 1  # the encoded labels are left as they are
+    unlabelled = Window("00", (0,), (Frame(pts, None, None),), np.eye(4)[None], (False,))
+    with pytest.raises(SystemExit, match="00 window 0: no labels"):
+        fsg.Targets.of(unlabelled, enc, label_map, "00 window 0", points=True)
 
 
 def _pose(yaw: float = 0.0, x: float = 0.0, y: float = 0.0) -> np.ndarray:
@@ -62,15 +132,7 @@ def test_carry_forward_turns_with_the_sensor(temporal_gate: ModuleType) -> None:
 
 @pytest.fixture(scope="module")
 def input_shift() -> ModuleType:
-    pytest.importorskip("scipy")  # free_space_gate's, which it imports
-    path = ROOT / "scripts" / "input_shift.py"
-    spec = importlib.util.spec_from_file_location("input_shift", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    with pytest.MonkeyPatch.context() as mp:
-        mp.syspath_prepend(str(path.parent))
-        spec.loader.exec_module(module)
-    return module
+    return _load_script("input_shift")
 
 
 def test_input_shift_changes_every_scan_and_nothing_else(input_shift: ModuleType) -> None:
