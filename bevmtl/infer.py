@@ -352,24 +352,28 @@ class StreamingPredictor:
         t1 = time.perf_counter()
         raw = self.backend.run(enc.bev)
         t2 = time.perf_counter()
+        assert enc.heights is not None  # BEVEncoder.encode_window always sets them
         if finite.all():
-            cells = enc.cells
-        else:
+            cells, heights = enc.cells, enc.heights
+        else:  # every point of the input: the non-finite ones outside, without a height
             cells = np.full(len(finite), -1, dtype=np.int64)
             cells[finite] = enc.cells
+            heights = np.full(len(finite), np.nan, dtype=np.float32)
+            heights[finite] = enc.heights
         decoded: dict[str, dict[str, np.ndarray]] = {}
         points_out: dict[str, dict[str, np.ndarray]] = {}
         threads = torch.get_num_threads()
         try:  # a few hundred thousand elements: a thread pool only adds wake-up latency
             torch.set_num_threads(1)
             with torch.inference_mode():
-                cell_index = torch.from_numpy(cells)
+                cell_index, point_z = torch.from_numpy(cells), torch.from_numpy(heights)
                 for name, task in self.tasks.items():
                     outputs = {k: torch.from_numpy(raw[n]) for k, n in self.groups[name].items()}
                     one = {k: v[0] for k, v in task.decode(outputs).items()}
                     decoded[name] = {k: v.numpy() for k, v in one.items()}
                     points_out[name] = {
-                        k: v.numpy() for k, v in task.point_outputs(one, cell_index).items()
+                        k: v.numpy()
+                        for k, v in task.point_outputs(one, cell_index, point_z).items()
                     }
         finally:
             torch.set_num_threads(threads)

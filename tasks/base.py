@@ -27,8 +27,10 @@ data workers by a picklable ``SampleFields``).
 Deployment and pictures use one decoding path, the torch-only ``decode``:
 
 * ``decode(outputs) -> dict[str, (B, ...)]`` (batched; training metrics use it too);
-* ``point_outputs(decoded, cells)``: per-point values of one sample back-projected from its
-  cells (``cells (N,)`` flat cell index, ``-1`` outside the grid);
+* ``point_outputs(decoded, cells, heights)``: per-point values of one sample back-projected
+  from its cells (``cells (N,)`` flat cell index, ``-1`` outside the grid; ``heights (N,)``
+  each point's z [m] in frame t's LiDAR frame, NaN for a point the reader dropped, or None
+  where the caller has none);
 * ``write_predictions(decoded, points, meta, root)``: prediction files of one sample;
 * ``draw(decoded, sample)``: picture panels (and boxes) of one sample, its labels alone when
   ``decoded`` is None;
@@ -336,8 +338,10 @@ class Task(nn.Module, abc.ABC):
             try:
                 cast = _parse_bool(value) if kind is bool else kind(value)
             except (TypeError, ValueError):
+                article = "an" if kind.__name__[0] in "aeiou" else "a"
                 raise ValueError(
-                    f"{type(self).__name__} decode option {key}={value!r}: not a {kind.__name__}"
+                    f"{type(self).__name__} decode option {key}={value!r}: "
+                    f"not {article} {kind.__name__}"
                 ) from None
             setattr(self, key, cast)
 
@@ -400,8 +404,12 @@ class Task(nn.Module, abc.ABC):
 
     # ------------------------------------------------------------------ deployment
 
-    def point_outputs(self, decoded: Mapping[str, Tensor], cells: Tensor) -> dict[str, Tensor]:
-        """Per-point values ``{key: (N, ...)}`` of one decoded sample (default: none)."""
+    def point_outputs(
+        self, decoded: Mapping[str, Tensor], cells: Tensor, heights: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """Per-point values ``{key: (N, ...)}`` of one decoded sample (default: none), from
+        each point's cell ``cells (N,)`` and, for a rule that needs more than its cell, its
+        z ``heights (N,)`` [m] in frame t's LiDAR frame (module docstring)."""
         return {}
 
     def write_predictions(

@@ -9,7 +9,8 @@ The task reads from a collated batch (a plain dict, never modified):
   all 255, which the losses and metrics already ignore.
 * ``point_cells`` / ``point_motion`` (optional): per sample ``(N_i,) int64`` flat cell index
   ``row * W + col`` of each point of frame t (-1 outside the grid) and ``(N_i,) uint8`` per-point
-  class 0/1/255, for the point-level metric.
+  class 0/1/255, for the point-level metric; ``point_z`` (optional) ``(N_i,) float32`` each
+  point's z [m] in frame t's LiDAR frame, for the ground rule of the back-projection.
 
 Metrics (torchmetrics, states summed across DDP processes; one dataset-level confusion matrix,
 as in semantic-kitti-api, never a mean over frames or batches):
@@ -18,7 +19,8 @@ as in semantic-kitti-api, never a mean over frames or batches):
 * ``bev_iou_skip_empty``: the same, skipping frames whose ground truth has no moving cell (the
   LiMoSeg authors' protocol; see papers-and-peers.md §6).
 * ``point_iou``: moving IoU over the labelled points of frame t after back-projecting cell
-  predictions (``points_from_cells``); points outside the grid count as predicted static.
+  predictions (``points_from_cells``, with the task's ground rule); points outside the grid
+  count as predicted static.
 * ``point_iou_in_grid``: the same over points inside the grid only.
 
 ``points_from_cells``, ``grow_from_seeds`` and ``MotionSegTask.decode`` are the one decoding path
@@ -51,6 +53,7 @@ __all__ = [
     "StageMetrics",
     "cell_frequencies",
     "grow_from_seeds",
+    "height_above_floor",
     "points_from_cells",
 ]
 
@@ -58,19 +61,88 @@ __all__ = [
 BACKBONE_ENCODER_KEYS: tuple[str, ...] = ("enc1", "enc2", "enc3")
 
 
-def points_from_cells(moving: Tensor, cells: Tensor) -> Tensor:
+def _sliding_min(x: Tensor, window: int, dim: int) -> Tensor:
+    """``x`` with each element the minimum of the ``window`` (odd) elements centred on it along
+    ``dim`` (+inf beyond the ends), by doubling: minima over 1, 2, 4 ... elements, then two
+    overlapping spans cover the window, so about log2(window) elementwise minima in all. A
+    15-cell max-pooling of a 480 x 320 map takes 11 ms on one core; this takes under 1 ms."""
+    r = window // 2
+    pad = torch.full_like(x.narrow(dim, 0, 1), math.inf).expand(
+        *[r if d == dim else n for d, n in enumerate(x.shape)]
+    )
+    m = torch.cat([pad, x, pad], dim=dim)  # windows of 1 element
+    span = 1
+    while 2 * span <= window:  # m[i] = min over elements i .. i + span - 1 of the padded x
+        n = m.shape[dim] - span
+        m = torch.minimum(m.narrow(dim, 0, n), m.narrow(dim, span, n))
+        span *= 2
+    length = x.shape[dim]  # window i .. i + window - 1 = span at i and span at i + window - span
+    return torch.minimum(m.narrow(dim, 0, length), m.narrow(dim, window - span, length))
+
+
+def height_above_floor(heights: Tensor, cells: Tensor, shape: Sequence[int], window: int) -> Tensor:
+    """``(N,) float32``: how far [m] each point lies above the lowest point of frame t in the
+    ``window x window`` cells centred on its cell (its local floor; 0 for the lowest one), NaN
+    for points outside the grid or without a finite height.
+
+    Args:
+        heights: ``(N,)`` z [m] of each point in frame t's LiDAR frame.
+        cells: ``(N,) int64`` flat cell index ``row * W + col`` of each point, -1 outside.
+        shape: the grid's ``(H, W)``.
+        window: odd side of the neighbourhood, in cells (1: the point's own cell).
+    """
+    if heights.shape != cells.shape:
+        raise ValueError(f"heights {tuple(heights.shape)} vs cells {tuple(cells.shape)}")
+    h, w = int(shape[0]), int(shape[1])
+    z = heights.to(device=cells.device, dtype=torch.float32)
+    inside = (cells >= 0) & torch.isfinite(z)
+    # dense, no compaction: points outside scatter +inf into cell 0, which lowers nothing
+    idx = torch.where(inside, cells, 0)
+    floor = torch.full((h * w,), math.inf, dtype=torch.float32, device=cells.device)
+    floor = floor.scatter_reduce(0, idx, torch.where(inside, z, math.inf), reduce="amin")
+    if window > 1:  # a square's minimum: the minimum over rows of the minimum over columns
+        floor = _sliding_min(_sliding_min(floor.view(h, w), window, 0), window, 1).reshape(h * w)
+    return torch.where(inside, z - floor[idx], math.nan)
+
+
+def points_from_cells(
+    moving: Tensor,
+    cells: Tensor,
+    heights: Tensor | None = None,
+    ground_clearance: float = 0.0,
+    ground_window: int = 15,
+) -> Tensor:
     """Per-point prediction ``(N,) bool`` from a cell prediction ``moving (H, W) bool``.
+
+    A point takes its cell's decision, except that with ``ground_clearance`` > 0 a point of a
+    moving cell is moving only where it lies more than that [m] above its local floor (the
+    lowest point of frame t in the ``ground_window`` x ``ground_window`` cells about its cell,
+    ``height_above_floor``). Why: a BEV cell holds everything above it, so the cells of a walker
+    or a car hold the road under and beside it, and back-projected alone they mark that road
+    moving. The rule also drops the lowest return of a thing seen with nothing below it.
 
     Args:
         moving: ``(H, W)`` bool (or 0/1) moving mask of frame t.
         cells: ``(N,) int64`` flat cell index ``row * W + col`` of each point, -1 outside the grid.
+        heights: ``(N,)`` z [m] of each point in frame t's LiDAR frame; needed where
+            ``ground_clearance`` > 0.
+        ground_clearance: metres; 0 turns the rule off.
+        ground_window: odd side in cells of the neighbourhood the floor is taken over.
 
     Returns:
-        ``(N,) bool``: the prediction of each point's cell; points outside the grid are static.
+        ``(N,) bool``: the prediction of each point; points outside the grid are static.
     """
     if moving.ndim != 2:
         raise ValueError(f"expected moving (H, W), got {tuple(moving.shape)}")
-    return cell_values(moving.bool(), cells, False)
+    pred = cell_values(moving.bool(), cells, False)
+    if ground_clearance > 0.0:
+        if heights is None:
+            raise ValueError(
+                "MotionSegTask.ground_clearance > 0 needs the points' heights (batch 'point_z')"
+            )
+        lift = height_above_floor(heights, cells, moving.shape, ground_window)
+        pred = pred & (lift.to(pred.device) > ground_clearance)  # NaN compares False: static
+    return pred
 
 
 def cell_frequencies(label_maps: Iterable[Any]) -> list[float]:
@@ -171,9 +243,11 @@ class MovingIoU(_MovingConfusion):
 class PointMovingIoU(_MovingConfusion):
     """Dataset-level moving IoU over the labelled points of frame t.
 
-    ``update(preds, point_cells, point_motion)``: ``preds`` ``(B, H, W)`` bool mask or
-    ``(B, 2, H, W)`` logits; ``point_cells`` B tensors ``(N_i,) int64`` (-1 outside the grid);
-    ``point_motion`` B tensors ``(N_i,)`` 0/1/255 (a ``None`` entry skips that sample). Points
+    ``update(preds, point_cells, point_motion, point_z=None, ground_clearance=0,
+    ground_window=15)``: ``preds`` ``(B, H, W)`` bool mask or ``(B, 2, H, W)`` logits;
+    ``point_cells`` B tensors ``(N_i,) int64`` (-1 outside the grid); ``point_motion`` B tensors
+    ``(N_i,)`` 0/1/255 (a ``None`` entry skips that sample); ``point_z`` B tensors ``(N_i,)``
+    z [m], for ``points_from_cells``' ground rule (the task passes its decode options). Points
     outside the grid are predicted static, or dropped with ``in_grid_only``.
 
     Attributes:
@@ -191,6 +265,9 @@ class PointMovingIoU(_MovingConfusion):
         preds: Tensor,
         point_cells: Sequence[Tensor],
         point_motion: Sequence[Tensor | None],
+        point_z: Sequence[Tensor] | None = None,
+        ground_clearance: float = 0.0,
+        ground_window: int = 15,
     ) -> None:
         moving = _predicted_moving(preds)
         if len(point_cells) != moving.shape[0] or len(point_motion) != moving.shape[0]:
@@ -198,7 +275,10 @@ class PointMovingIoU(_MovingConfusion):
                 f"{moving.shape[0]} frames but {len(point_cells)} point_cells and "
                 f"{len(point_motion)} point_motion entries"
             )
-        for mask, cells, labels in zip(moving, point_cells, point_motion, strict=True):
+        if point_z is not None and len(point_z) != moving.shape[0]:
+            raise ValueError(f"{moving.shape[0]} frames but {len(point_z)} point_z entries")
+        heights: Sequence[Tensor | None] = point_z if point_z is not None else [None] * len(moving)
+        for mask, cells, labels, z in zip(moving, point_cells, point_motion, heights, strict=True):
             if labels is None:
                 continue
             cells = cells.to(mask.device)
@@ -207,7 +287,7 @@ class PointMovingIoU(_MovingConfusion):
                 raise ValueError(
                     f"point_cells {tuple(cells.shape)} vs labels {tuple(labels.shape)}"
                 )
-            pred = points_from_cells(mask, cells)
+            pred = points_from_cells(mask, cells, z, ground_clearance, ground_window)
             valid = labels != self.ignore_index
             if self.in_grid_only:
                 valid = valid & (cells >= 0)
@@ -330,6 +410,14 @@ class MotionSegTask(Task):
             export holds the value it was exported with (its manifest records it). It tests
             the frames bit for bit rather than the windows' ``padded`` flags, which the graph
             does not see; every path builds a padded slot as a copy of the scan it repeats.
+        ground_clearance: metres, >= 0: back-projected to the points (``point_outputs``, the
+            point metrics, prediction files), a point of a moving cell is moving only where it
+            lies more than this above the lowest point of frame t in the ``ground_window`` x
+            ``ground_window`` cells about its cell, so the road a walker stands on stays
+            static (``points_from_cells``). 0 (the default) gives every point its cell's
+            decision. A decode option; BEV cells and their metrics do not change.
+        ground_window: odd side in cells (>= 1) of the neighbourhood that floor is taken over
+            (15 cells: 1.5 m on a 0.1 m grid). A decode option.
 
     Metrics (``metric_set``): ``bev_iou``, ``bev_iou_skip_empty``, ``point_iou``,
     ``point_iou_in_grid`` (logged as ``<stage>/<task>/<name>``).
@@ -345,10 +433,14 @@ class MotionSegTask(Task):
         threshold: float = 0.5,
         static_without_past: bool = True,
         seed_threshold: float = 0.0,
+        ground_clearance: float = 0.0,
+        ground_window: int = 15,
     ) -> None:
         super().__init__(metrics_on_train)
         self.threshold = threshold
         self.seed_threshold = seed_threshold
+        self.ground_clearance = ground_clearance
+        self.ground_window = ground_window
         self.static_without_past = bool(static_without_past)
         if use_backbone_encoder not in (True, False, "auto"):
             raise ValueError(
@@ -404,7 +496,8 @@ class MotionSegTask(Task):
 
         Returns:
             ``{"motion": (B, H, W) int64}`` plus ``point_cells`` / ``point_motion`` (lists of B
-            ``(N_i,)`` tensors) when the batch has both.
+            ``(N_i,)`` tensors) when the batch has both, and ``point_z`` with them where it
+            has that.
         """
         motion = batch.get("motion")
         if motion is None:
@@ -418,6 +511,8 @@ class MotionSegTask(Task):
         if batch.get("point_cells") is not None and batch.get("point_motion") is not None:
             targets["point_cells"] = batch["point_cells"]
             targets["point_motion"] = batch["point_motion"]
+            if batch.get("point_z") is not None:
+                targets["point_z"] = batch["point_z"]
         return targets
 
     def forward(
@@ -465,7 +560,14 @@ class MotionSegTask(Task):
         metrics["bev_iou_skip_empty"].update(moving, target)
         if targets.get("point_cells") is not None and targets.get("point_motion") is not None:
             for key in ("point_iou", "point_iou_in_grid"):
-                metrics[key].update(moving, targets["point_cells"], targets["point_motion"])
+                metrics[key].update(
+                    moving,
+                    targets["point_cells"],
+                    targets["point_motion"],
+                    targets.get("point_z"),
+                    self.ground_clearance,
+                    self.ground_window,
+                )
 
     @property
     def threshold(self) -> float:
@@ -485,11 +587,38 @@ class MotionSegTask(Task):
     def seed_threshold(self, value: float) -> None:
         self._seed_threshold = _probability("seed_threshold", value, zero_allowed=True)
 
+    @property
+    def ground_clearance(self) -> float:
+        """Metres a point of a moving cell must lie above its local floor to be moving (0: off)."""
+        return self._ground_clearance
+
+    @ground_clearance.setter
+    def ground_clearance(self, value: float) -> None:
+        c = float(value)
+        if not (c >= 0.0 and math.isfinite(c)):  # NaN fails both
+            raise ValueError(f"MotionSegTask.ground_clearance must be >= 0 metres, got {value!r}")
+        self._ground_clearance = c
+
+    @property
+    def ground_window(self) -> int:
+        """Odd side in cells of the neighbourhood a point's floor is the lowest point of."""
+        return self._ground_window
+
+    @ground_window.setter
+    def ground_window(self, value: int) -> None:
+        if isinstance(value, bool) or int(value) != value or value < 1 or int(value) % 2 == 0:
+            raise ValueError(
+                f"MotionSegTask.ground_window must be an odd count >= 1, got {value!r}"
+            )
+        self._ground_window = int(value)
+
     def decode_options(self) -> dict[str, Any]:
         return {
             "threshold": self.threshold,
             "seed_threshold": self.seed_threshold,
             "static_without_past": self.static_without_past,
+            "ground_clearance": self.ground_clearance,
+            "ground_window": self.ground_window,
         }
 
     def forward_decode_options(self) -> tuple[str, ...]:
@@ -545,9 +674,16 @@ class MotionSegTask(Task):
 
     # ------------------------------------------------------------------ deployment
 
-    def point_outputs(self, decoded: Mapping[str, Tensor], cells: Tensor) -> dict[str, Tensor]:
-        """``{"moving": (N,) bool}``: each point's cell decision (static outside the grid)."""
-        return {"moving": points_from_cells(decoded["moving"], cells)}
+    def point_outputs(
+        self, decoded: Mapping[str, Tensor], cells: Tensor, heights: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """``{"moving": (N,) bool}``: each point's cell decision (static outside the grid),
+        with the ground rule where ``ground_clearance`` > 0 (``points_from_cells``; it needs
+        ``heights (N,)``, z [m] in frame t's LiDAR frame)."""
+        moving = points_from_cells(
+            decoded["moving"], cells, heights, self.ground_clearance, self.ground_window
+        )
+        return {"moving": moving}
 
     def write_predictions(
         self,
@@ -600,7 +736,10 @@ class MotionSegTask(Task):
                 "moving where logit_moving - logit_static > ln(t / (1 - t)) per cell, t = "
                 "decode_options.threshold (0.5: argmax), kept only in the 8-connected regions "
                 "of such cells that hold a cell with p_moving > decode_options.seed_threshold "
-                "(hysteresis; none at or below threshold); points take their cell's; with "
+                "(hysteresis; none at or below threshold); points take their cell's, except "
+                "that with decode_options.ground_clearance c > 0 a point is moving only where "
+                "its z exceeds by more than c the lowest z of frame t's points in the "
+                "ground_window x ground_window cells about its cell; with "
                 "decode_options.static_without_past, a window whose past frames equal frame t "
                 "is static everywhere (in the graph)"
             ),

@@ -230,6 +230,47 @@ def test_eval_writes_one_value_per_point_of_the_bin(tmp_path: Path) -> None:
         # every finite point lies inside the grid, in an occupied (so "moving") cell
         want = np.where(finite, RAW_MOVING, RAW_STATIC) if i == 1 else np.full(100, RAW_MOVING)
         np.testing.assert_array_equal(sem, want)
+    # the heights travel with the cells: the finite points' z, the file's order
+    raw = read_scan(seq.path / "velodyne" / "000001.bin")
+    np.testing.assert_array_equal(sample["point_z"].numpy(), raw[finite, 2])
+    # with the ground rule (0.05 m over the lowest point within 41 x 41 cells: these scans are
+    # sparse), by brute force over the .bin's points; the non-finite ones (no height) static
+    dm.setup("test")
+    module = _Module()
+    module.model.tasks["motion"].set_decode_options({"ground_clearance": 0.05, "ground_window": 41})
+    _write_predictions(module, dm, tmp_path / "ground")
+    grid = dm.dataset("val").encoder.grid
+    for i in range(3):
+        sem, _ = read_label(
+            tmp_path / "ground" / "sequences" / "00" / "predictions" / f"{i:06d}.label"
+        )
+        pts = read_scan(seq.path / "velodyne" / f"{i:06d}.bin")
+        ok = np.isfinite(pts).all(axis=1)
+        cell = np.full(len(pts), -1)
+        cell[ok] = grid.linear_index(pts[ok])
+        row, col = np.divmod(cell, grid.shape[1])
+        want = np.zeros(len(pts), dtype=bool)
+        for j in np.flatnonzero(cell >= 0):
+            near = (cell >= 0) & (abs(row - row[j]) <= 20) & (abs(col - col[j]) <= 20)
+            want[j] = pts[j, 2] - pts[near, 2].min() > 0.05
+        assert 0 < np.count_nonzero(want) < np.count_nonzero(ok)
+        np.testing.assert_array_equal(sem, np.where(want, RAW_MOVING, RAW_STATIC))
+
+
+def test_raw_point_values_spread_a_sample_over_the_bin() -> None:
+    from bevmtl.data.datamodule import raw_point_values
+    from bevmtl.data.semantickitti import DataError
+
+    kept = torch.tensor([True, False, True, True, False])
+    meta = {"sequence": "00", "frame": 7, "point_kept": kept}
+    out = raw_point_values(torch.tensor([1.0, 2.0, 3.0]), meta, math.nan)
+    np.testing.assert_array_equal(out.numpy(), [1.0, np.nan, 2.0, 3.0, np.nan])
+    cells = raw_point_values(torch.tensor([[4], [5], [6]]), meta, -1)  # trailing axes kept
+    assert cells.tolist() == [[4], [-1], [5], [6], [-1]]
+    values = torch.tensor([1.0, 2.0])
+    assert raw_point_values(values, {"sequence": "00", "frame": 7}, math.nan) is values
+    with pytest.raises(DataError, match="sequence 00 scan 7: 2 per-point values for 3 kept"):
+        raw_point_values(values, meta, math.nan)
 
 
 # ============================================================================ 3. stale caches
@@ -291,6 +332,24 @@ def test_sample_cache_follows_changed_input_files(tmp_path: Path) -> None:
     again = _dataset(tmp_path / "data", tmp_path / "cache")
     assert torch.equal(again[2]["bev"][1], after)
     assert again.encoder.calls == 0  # type: ignore[attr-defined]  # a new run: from the cache
+
+
+def test_a_cached_sample_without_point_heights_is_made_again(tmp_path: Path) -> None:
+    """Cache files written before samples carried ``point_z`` lack it: they are recomputed
+    and rewritten, not read half-filled."""
+    write_sequence(tmp_path / "data", num_scans=3, num_points=100)
+    ds = _dataset(tmp_path / "data", tmp_path / "cache")
+    want = ds[1]["point_z"]
+    [path] = (tmp_path / "cache").rglob("*.npz")
+    with np.load(path) as z:
+        old = {k: z[k] for k in z.files if k != "point_z"}
+    np.savez(path, **old)
+    again = _dataset(tmp_path / "data", tmp_path / "cache")
+    assert torch.equal(again[1]["point_z"], want)
+    assert again.encoder.calls == 1  # type: ignore[attr-defined]
+    with np.load(path) as z:
+        assert "point_z" in z.files
+    assert torch.equal(_dataset(tmp_path / "data", tmp_path / "cache")[1]["point_z"], want)
 
 
 def test_class_frequencies_and_filter_caches_follow_scans(tmp_path: Path) -> None:

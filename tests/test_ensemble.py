@@ -247,7 +247,6 @@ def test_eval_infer_and_export_take_a_list_of_checkpoints(
     from bevmtl.cli.infer import main as infer
     from bevmtl.data.labels import RAW_MOVING, RAW_STATIC
     from bevmtl.data.semantickitti import SemanticKITTISequence, read_label
-    from bevmtl.tasks.motion import points_from_cells
 
     other = perturbed_checkpoint(tiny_ckpt, tmp_path / "other.ckpt")
     pair = f"ckpt_path=[{tiny_ckpt},{other}]"
@@ -259,7 +258,8 @@ def test_eval_infer_and_export_take_a_list_of_checkpoints(
         sample = ds[i]
         with torch.no_grad():
             moving = task.decode(ensemble({"bev": sample["bev"][None]})["motion"])["moving"][0]
-        flags.append(points_from_cells(moving, sample["point_cells"]).numpy())
+        points = task.point_outputs({"moving": moving}, sample["point_cells"], sample["point_z"])
+        flags.append(points["moving"].numpy())
     assert any(f.any() for f in flags), "the ensemble must call some points moving"
 
     seq_dir = tiny_root / "sequences" / "01"

@@ -165,8 +165,10 @@ def test_manifest_records_what_deployment_needs(exported: Any, tiny_ckpt: Path) 
         "threshold": 0.5,
         "seed_threshold": 0.9,
         "static_without_past": True,
+        "ground_clearance": 0.05,
+        "ground_window": 15,
     }
-    assert "seed_threshold" in motion["decode"]
+    assert "seed_threshold" in motion["decode"] and "ground_clearance" in motion["decode"]
     assert m["test_time_augmentation"] == "none"  # tta=mirror puts both views into the graph
     assert (m["opset"], m["ir_version"], m["exporter"]) == (17, 8, "torchscript")
     assert m["libraries"]["onnx"] == onnx.__version__ and m["libraries"]["torch"]
@@ -592,13 +594,15 @@ def test_evaluation_figures_are_the_task_metrics(
 ) -> None:
     """The table's motion figures are what the motion task's metrics give for the PyTorch
     model's decoded masks (the checkpoint's decode options: threshold and seeds) on every
-    validation window (the evaluation goes through the Task contract)."""
+    validation window (the evaluation goes through the Task contract; the points with its
+    ground rule, from their heights)."""
     from bevmtl.checkpoint import load_model
     from bevmtl.tasks.motion import MovingIoU, PointMovingIoU
 
     model, _ = load_model(exported.manifest["checkpoint"])
     task = model.tasks["motion"]
     assert task.seed_threshold == 0.9  # conf/task/motion.yaml's hysteresis is in the table
+    assert (task.ground_clearance, task.ground_window) == (0.05, 15)  # and its ground rule
     iou, skip, point = MovingIoU(), MovingIoU(skip_empty_frames=True), PointMovingIoU()
     for sample in _val_windows(tiny_datamodule(tiny_root)):
         with torch.no_grad():
@@ -606,7 +610,9 @@ def test_evaluation_figures_are_the_task_metrics(
         moving = task.decode(raw)["moving"]
         iou.update(moving, sample["motion"][None])
         skip.update(moving, sample["motion"][None])
-        point.update(moving, [sample["point_cells"]], [sample["point_motion"]])
+        point.update(
+            moving, [sample["point_cells"]], [sample["point_motion"]], [sample["point_z"]], 0.05, 15
+        )
     row = {r.name: r for r in exported.rows}["FP32 PyTorch (CPU)"]
     assert row.windows == 6 and row.metrics["windows"] == 6
     assert row.metrics["motion/bev_iou"] == pytest.approx(float(iou.compute()), abs=1e-6)

@@ -37,7 +37,6 @@ def _batch_predictions(datamodule: Any, ckpt: Path) -> list[dict[str, Any]]:
     """Per validation window (sequence 01, in order): logits, BEV mask and per-point flags as
     batch evaluation computes them (data pipeline + model + task decoding)."""
     from bevmtl.checkpoint import load_model
-    from bevmtl.tasks.motion import points_from_cells
 
     model, _ = load_model(ckpt)
     task = model.tasks["motion"]
@@ -48,7 +47,8 @@ def _batch_predictions(datamodule: Any, ckpt: Path) -> list[dict[str, Any]]:
         with torch.no_grad():
             raw = model({"bev": sample["bev"][None]})["motion"]
         moving = task.decode(raw)["moving"][0]
-        flags = points_from_cells(moving, sample["point_cells"]).numpy()
+        flags = task.point_outputs({"moving": moving}, sample["point_cells"], sample["point_z"])
+        flags = flags["moving"].numpy()
         out.append(
             {
                 "logits": raw["logits"][0].numpy(),
@@ -83,6 +83,33 @@ def test_streaming_matches_batch_evaluation(
         seg.reset()
         assert seg.history == 0
         assert seg.step(seq.scan(3), seq.poses[3]).padded == (False, True, True)
+
+
+def test_the_ground_rule_streams_as_the_batch_pipeline_back_projects(
+    tiny_root: Path, ckpt: Path, tiny_datamodule: Any
+) -> None:
+    """With ``ground_clearance`` the stream's point labels are ``points_from_cells`` of the
+    batch pipeline's mask, cells and heights (each the scan's own z); the rule only removes."""
+    from bevmtl.infer import StreamingSegmenter
+    from bevmtl.tasks.motion import points_from_cells
+
+    seq = SemanticKITTISequence(tiny_root / "sequences" / "01")
+    dataset = tiny_datamodule(tiny_root).dataset("val")
+    batch = _batch_predictions(tiny_datamodule(tiny_root), ckpt)
+    seg = StreamingSegmenter.from_checkpoint(ckpt, threads=1)
+    seg.tasks["motion"].set_decode_options({"ground_clearance": 0.1, "ground_window": 3})
+    removed = 0
+    for i, ref in enumerate(batch):
+        sample = dataset[i]
+        np.testing.assert_array_equal(sample["point_z"].numpy(), seq.scan(i)[:, 2])
+        mask, cells = torch.from_numpy(ref["mask"]), sample["point_cells"]
+        want = points_from_cells(mask, cells, sample["point_z"], 0.1, 3).numpy()
+        got = seg.step(seq.scan(i), seq.poses[i]).points["motion"]["moving"]
+        np.testing.assert_array_equal(got, want)
+        every = points_from_cells(mask, cells).numpy()  # each point its cell's decision
+        assert not (want & ~every).any()
+        removed += int(np.count_nonzero(every & ~want))
+    assert removed > 0  # the rule acted on some moving cell's low points
 
 
 def test_int8_stream_agrees_and_non_finite_points_are_static(export_dir: Path) -> None:
@@ -172,13 +199,14 @@ def test_infer_cli_decode_option_moves_the_operating_point(
     t = float(np.quantile(probs, 0.9))
     assert abs(t - 0.5) > 1e-3
     args = ["--ckpt", str(ckpt), "--sequence", str(seq_dir), "--out", str(tmp_path / "a")]
+    cellwise = ["--decode", "motion.ground_clearance=0"]  # every point its cell's decision
     plain = ["--decode", f"motion.threshold={t!r}", "--decode", "motion.seed_threshold=0"]
-    assert main([*args, *plain]) == 0
+    assert main([*args, *plain, *cellwise]) == 0
     # seeds at the 99th percentile: some regions above t hold one, some do not
     s = float(np.quantile(probs, 0.99))
     hysteresis = ["--decode", f"motion.threshold={t!r}", "--decode", f"motion.seed_threshold={s!r}"]
     out_b = ["--out", str(tmp_path / "b")]
-    assert main([*args[:-2], *out_b, *hysteresis]) == 0
+    assert main([*args[:-2], *out_b, *hysteresis, *cellwise]) == 0
     seq = SemanticKITTISequence(seq_dir)
     changed = dropped = 0
     for i, (ref, d) in enumerate(zip(batch, diff, strict=True)):
@@ -193,7 +221,8 @@ def test_infer_cli_decode_option_moves_the_operating_point(
             flags[run] = np.where(cells >= 0, mask[np.maximum(cells, 0)], False)
             sem, _ = read_label(tmp_path / run / "sequences" / "01" / "predictions" / name)
             np.testing.assert_array_equal(sem, np.where(flags[run], RAW_MOVING, RAW_STATIC))
-        changed += int(np.count_nonzero(flags["a"] != ref["flags"]))
+        default = np.where(cells >= 0, ref["mask"].ravel()[np.maximum(cells, 0)], False)
+        changed += int(np.count_nonzero(flags["a"] != default))  # the default's cells' points
         dropped += int(np.count_nonzero(flags["a"] & ~flags["b"]))  # points the seeds drop
     assert changed > 0 and dropped > 0
     capsys.readouterr()

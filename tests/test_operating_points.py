@@ -71,6 +71,28 @@ def test_each_swept_value_scores_as_its_own_evaluation(
     assert rows[0]["metrics"] != rows[2]["metrics"]  # the values do change the figures
 
 
+def test_the_ground_rule_moves_the_point_figures_alone(
+    compose_cfg: Any, tiny_root: Path, tiny_ckpt: Path, tiny_overrides: list[str], tmp_path: Path
+) -> None:
+    """``ground_clearance`` swept scores as its own evaluation at each value; the BEV figures
+    stay, the point figures move."""
+    args = (compose_cfg, tiny_root, tiny_ckpt, tiny_overrides)
+    _, out = _eval(*args, tmp_path / "sweep", "+sweep.motion.ground_clearance=[0.0,0.1]")
+    rows = json.loads((out / "sweep.json").read_text())
+    alone = [
+        _figures(_eval(*args, tmp_path / f"g{c}", f"+decode.motion.ground_clearance={c}")[0])
+        for c in ("0.0", "0.1")
+    ]
+    for row, figures in zip(rows, alone, strict=True):
+        assert set(row["metrics"]) == set(figures)
+        for name, value in figures.items():
+            assert row["metrics"][name] == pytest.approx(value, abs=1e-6), (row["value"], name)
+    cellwise, ground = alone
+    for name in ("bev_iou", "bev_iou_skip_empty"):
+        assert ground[name] == pytest.approx(cellwise[name], abs=1e-9)
+    assert ground["point_iou_in_grid"] != pytest.approx(cellwise["point_iou_in_grid"], abs=1e-6)
+
+
 def test_an_option_that_acts_in_forward_runs_the_network_again(
     compose_cfg: Any, tiny_root: Path, tiny_ckpt: Path, tiny_overrides: list[str], tmp_path: Path
 ) -> None:

@@ -24,6 +24,7 @@ from bevmtl.tasks.motion import (
     PointMovingIoU,
     cell_frequencies,
     grow_from_seeds,
+    height_above_floor,
     points_from_cells,
 )
 
@@ -165,6 +166,99 @@ def test_points_from_cells_outside_is_static():
         points_from_cells(moving, torch.tensor([6]))
 
 
+# --- the ground rule of the back-projection (a 3 x 3 grid, flat cells 0..8) -----------------------
+# Cell 4 (the centre) holds a walker's foot at -1.70 m, its knee at -1.00 and head at -0.20; cell
+# 0 holds road at -1.80 m, cell 8 road at -1.75; then a point outside the grid and one without a
+# finite height (the reader's NaN).
+GROUND_CELLS = torch.tensor([4, 4, 4, 0, 8, -1, 4])
+GROUND_Z = torch.tensor([-1.70, -1.00, -0.20, -1.80, -1.75, -1.0, math.nan])
+
+
+def test_height_above_floor_by_hand():
+    own = height_above_floor(GROUND_Z, GROUND_CELLS, (3, 3), window=1)
+    # each point over its own cell's lowest: the foot is its cell's floor
+    np.testing.assert_allclose(own[:5].numpy(), [0.0, 0.70, 1.50, 0.0, 0.0], atol=1e-6)
+    assert torch.isnan(own[5:]).all()  # outside the grid, no height
+    near = height_above_floor(GROUND_Z, GROUND_CELLS, (3, 3), window=3)
+    # cell 4's 3 x 3 neighbourhood holds the road of cells 0 and 8 (floor -1.80); corner cell
+    # 8's holds cells 4, 5, 7, 8 only, so its road is its floor (not cell 0's, 0.05 m lower)
+    np.testing.assert_allclose(near[:5].numpy(), [0.10, 0.80, 1.60, 0.0, 0.0], atol=1e-6)
+    with pytest.raises(ValueError, match="heights"):
+        height_above_floor(GROUND_Z[:3], GROUND_CELLS, (3, 3), window=3)
+
+
+@pytest.mark.parametrize("window", [1, 3, 5, 9, 15, 31])
+def test_height_above_floor_equals_a_brute_force_minimum(window: int):
+    """Random points on a 20 x 17 grid (some outside, some without a height): each point's
+    height over the lowest point whose cell lies within window // 2 rows and columns of its."""
+    g = torch.Generator().manual_seed(window)
+    h, w, n = 20, 17, 300
+    cells = torch.randint(-1, h * w, (n,), generator=g)
+    z = torch.rand(n, generator=g) * 3.0 - 2.0
+    z[::37] = math.nan
+    got = height_above_floor(z, cells, (h, w), window).numpy()
+    zn, cn = z.numpy(), cells.numpy()
+    ok = (cn >= 0) & np.isfinite(zn)
+    rows, cols = np.divmod(cn, w)
+    r = window // 2
+    for i in range(n):
+        if not ok[i]:
+            assert np.isnan(got[i])
+            continue
+        near = ok & (np.abs(rows - rows[i]) <= r) & (np.abs(cols - cols[i]) <= r)
+        assert got[i] == pytest.approx(zn[i] - zn[near].min(), abs=1e-6)
+
+
+def test_points_from_cells_keeps_the_road_under_a_mover_static():
+    moving = torch.zeros(3, 3, dtype=torch.bool)
+    moving[1, 1] = True  # the walker's cell
+    every = points_from_cells(moving, GROUND_CELLS)
+    assert every.tolist() == [True, True, True, False, False, False, True]
+    kept = points_from_cells(moving, GROUND_CELLS, GROUND_Z, ground_clearance=0.15, ground_window=3)
+    # the foot is 0.10 m above the road beside it: static; knee and head moving; no height: static
+    assert kept.tolist() == [False, True, True, False, False, False, False]
+    # a clearance over the knee's 0.80 m leaves the head alone; 0 turns the rule off
+    high = points_from_cells(moving, GROUND_CELLS, GROUND_Z, 1.0, 3)
+    assert high.tolist() == [False, False, True, False, False, False, False]
+    assert points_from_cells(moving, GROUND_CELLS, GROUND_Z, 0.0, 3).tolist() == every.tolist()
+    # only its own cell: the foot is its floor (0 above it), the knee 0.70 m above the foot
+    assert points_from_cells(moving, GROUND_CELLS, GROUND_Z, 0.05, 1).tolist()[:3] == [
+        False,
+        True,
+        True,
+    ]
+    with pytest.raises(ValueError, match="ground_clearance > 0 needs the points' heights"):
+        points_from_cells(moving, GROUND_CELLS, None, 0.05, 3)
+
+
+def test_point_iou_and_point_outputs_apply_the_task_ground_rule():
+    """The same rule in the point metric (through ``update``, with the task's options) and in
+    ``point_outputs``: the foot's road is labelled static, so it is a false positive without it."""
+    labels = torch.tensor([0, 1, 1, 0, 0, 0, IGN], dtype=torch.uint8)  # foot point: road, static
+    logits = as_logits(torch.tensor([[[0, 0, 0], [0, 1, 0], [0, 0, 0]]]).bool())
+    task = MotionSegTask(StandInHead())
+    targets = {
+        "motion": torch.zeros(1, 3, 3, dtype=torch.long),
+        "point_cells": [GROUND_CELLS],
+        "point_motion": [labels],
+        "point_z": [GROUND_Z],
+    }
+    task.update_metrics("val", {"logits": logits}, targets)
+    assert task.metrics["val"]["point_iou"].confmat.tolist() == [[3, 1], [0, 2]]  # FP: the foot
+    task.set_decode_options({"ground_clearance": "0.15", "ground_window": "3"})
+    task.metrics["val"].reset()
+    task.update_metrics("val", {"logits": logits}, targets)
+    assert task.metrics["val"]["point_iou"].confmat.tolist() == [[4, 0], [0, 2]]
+    decoded = {"moving": logits[0, 1] > logits[0, 0]}
+    out = task.point_outputs(decoded, GROUND_CELLS, GROUND_Z)["moving"]
+    assert out.tolist() == [False, True, True, False, False, False, False]
+    with pytest.raises(ValueError, match="needs the points' heights"):
+        task.point_outputs(decoded, GROUND_CELLS)
+    metric = PointMovingIoU()  # the metric alone, without heights: every point its cell's
+    metric.update(logits, [GROUND_CELLS], [labels])
+    assert metric.confmat.tolist() == [[3, 1], [0, 2]]
+
+
 def test_point_iou_counts_outside_points_static():
     metric = PointMovingIoU()
     metric.update(POINT_PREDS, POINT_CELLS, POINT_MOTION)
@@ -206,7 +300,10 @@ def test_build_targets_keeps_batch_and_carries_points():
     targets = task.build_targets(batch)
     assert targets is not None
     assert targets["motion"].dtype == torch.int64 and batch["motion"].dtype == torch.uint8
-    assert targets["point_cells"] is POINT_CELLS
+    assert targets["point_cells"] is POINT_CELLS and "point_z" not in targets
+    batch["point_z"] = [torch.zeros(len(c)) for c in POINT_CELLS]
+    targets = task.build_targets(batch)
+    assert targets is not None and targets["point_z"] is batch["point_z"]
     with pytest.raises(ValueError, match="do not match"):
         task.build_targets({"bev": batch["bev"], "motion": batch["motion"][:, :8]})
 
@@ -409,6 +506,8 @@ def test_decode_options_cast_validate_and_name_the_choices():
         "threshold": 0.5,
         "seed_threshold": 0.0,
         "static_without_past": True,
+        "ground_clearance": 0.0,
+        "ground_window": 15,
     }
     task.set_decode_options({"threshold": "0.8"})  # a command line gives strings
     assert task.threshold == 0.8 and task.decode_options()["threshold"] == 0.8
@@ -418,7 +517,10 @@ def test_decode_options_cast_validate_and_name_the_choices():
     assert task.static_without_past is True
     with pytest.raises(ValueError, match="static_without_past='maybe': not a bool"):
         task.set_decode_options({"static_without_past": "maybe"})
-    known = r"\['seed_threshold', 'static_without_past', 'threshold'\]"
+    known = (
+        r"\['ground_clearance', 'ground_window', 'seed_threshold', 'static_without_past', "
+        r"'threshold'\]"
+    )
     with pytest.raises(ValueError, match=rf"no decode option 'thresh'; it has {known}"):
         task.set_decode_options({"thresh": 0.3})
     with pytest.raises(ValueError, match="threshold='high': not a float"):
@@ -427,6 +529,17 @@ def test_decode_options_cast_validate_and_name_the_choices():
         with pytest.raises(ValueError, match=r"must lie in \(0, 1\)"):
             task.set_decode_options({"threshold": bad})
     assert task.threshold == 0.8  # the refusals changed nothing
+    task.set_decode_options({"ground_clearance": "0.05", "ground_window": "3"})
+    assert (task.ground_clearance, task.ground_window) == (0.05, 3)
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="ground_clearance must be >= 0 metres"):
+            task.set_decode_options({"ground_clearance": bad})
+    for bad in (0, 4, -3, 2.5):
+        with pytest.raises(ValueError, match="ground_window must be an odd count >= 1"):
+            MotionSegTask(StandInHead(), ground_window=bad)
+    with pytest.raises(ValueError, match=r"ground_window='2.5': not an int"):
+        task.set_decode_options({"ground_window": "2.5"})
+    assert (task.ground_clearance, task.ground_window) == (0.05, 3)
     with pytest.raises(ValueError, match=r"must lie in \(0, 1\)"):
         MotionSegTask(StandInHead(), threshold=1.5)
 

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -136,7 +137,7 @@ def _write_predictions(
     """Run the model over the test split; every task decodes each window (``Task.decode``),
     adds it to the per-frame report where it gives one (``Task.report_masks``) and, when
     ``root`` is given, writes its prediction files (``Task.point_outputs`` on the points of the
-    ``.bin``, then ``Task.write_predictions``).
+    ``.bin``, their cells and heights, then ``Task.write_predictions``).
 
     Per-point outputs cover every point of the file (``raw_point_cells``): points the reader
     dropped as non-finite get the cell index -1, like points outside the grid.
@@ -145,7 +146,7 @@ def _write_predictions(
 
     Returns ``(number of files written, task name -> per-frame statistics)``.
     """
-    from bevmtl.data.datamodule import raw_point_cells
+    from bevmtl.data.datamodule import raw_point_cells, raw_point_values
     from bevmtl.tasks.base import one_sample
 
     reports: dict[str, FrameStatsAccumulator] = {}
@@ -166,7 +167,9 @@ def _write_predictions(
                     if root is None:
                         continue
                     cells = raw_point_cells(batch["point_cells"][b], meta)
-                    points = task.point_outputs(one, cells)
+                    z = batch.get("point_z")
+                    heights = None if z is None else raw_point_values(z[b], meta, math.nan)
+                    points = task.point_outputs(one, cells, heights)
                     n += len(task.write_predictions(one, points, meta, root))
             if sweep is not None:
                 sweep.update(module.model, batch, outputs)

@@ -150,6 +150,9 @@ class EncodedWindow:
         padded: ``(T,) bool`` which past frames repeat the earliest scan (sequence start).
         dropped: non-finite points of frame t left out by the encoder (``EncodedScan.dropped``;
             0 for frames read with ``SemanticKITTISequence``, which drops them first).
+        heights: ``(N_t,) float32`` z [m] of each point of frame t in its own LiDAR frame (as
+            ``cells``, one per input point; what a task's point back-projection may read), or
+            ``None`` where a caller built the window without it.
     """
 
     bev: npt.NDArray[np.float32]
@@ -158,6 +161,7 @@ class EncodedWindow:
     point_motion: npt.NDArray[np.uint8] | None
     padded: tuple[bool, ...]
     dropped: int = 0
+    heights: npt.NDArray[np.float32] | None = None
 
 
 @dataclass(frozen=True)
@@ -397,8 +401,9 @@ class BEVEncoder:
         if sem is not None:
             point_motion = (label_map or _DEFAULT_MAP).motion(sem)
             motion = self._cell_labels(current.cell, point_motion[current.sel])
+        heights = np.ascontiguousarray(window.frames[0].points[:, 2], dtype=np.float32)
         return EncodedWindow(
-            bev, motion, current.cells, point_motion, window.padded, current.dropped
+            bev, motion, current.cells, point_motion, window.padded, current.dropped, heights
         )
 
     def _visibility(

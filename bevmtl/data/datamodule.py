@@ -5,6 +5,8 @@ A sample is a plain dict (DESIGN.md §3):
 * ``bev``: ``(T, C, H, W) float32`` frames ``[t, t-1, ...]``, past frames compensated into t;
 * ``motion``: ``(H, W) int64`` cell labels 0/1/255 (only when the sequence has labels);
 * ``point_cells``: ``(N,) int64`` cell of each point of frame t, ``-1`` outside the grid;
+* ``point_z``: ``(N,) float32`` z [m] of each point of frame t in its LiDAR frame (after any
+  augmentation, as ``point_cells``), for a task's point back-projection;
 * ``point_motion``: ``(N,) uint8`` per-point class 0/1/255 (only with labels);
 * ``boxes``: ``(M, 7) float32`` objects of frame t (x, y, z, l, w, h, yaw; its LiDAR frame,
   metres, radians) and ``box_labels``: ``(M,) int64`` class index, when boxes are asked for
@@ -71,6 +73,7 @@ __all__ = [
     "WindowDataset",
     "collate_windows",
     "raw_point_cells",
+    "raw_point_values",
 ]
 
 log = logging.getLogger(__name__)
@@ -295,13 +298,21 @@ class WindowDataset(Dataset[dict[str, Any]]):
         # a cached sample is used only while every file it was made from is unchanged
         stamp = _sample_stamp(self.index, k) if path is not None else ""
         arrays = _read_cached(path, stamp) if path is not None else None
+        if arrays is not None and "point_z" not in arrays:
+            arrays = None  # cached before samples carried point heights: made again
         if arrays is None:
             window = self.index[k]
             if augmenting:
                 assert rng is not None
                 window = self._augmented(window, rng, plan)
             enc = self.encoder.encode_window(window, self.label_map)
-            arrays = {"bev": enc.bev, "point_cells": enc.cells, "padded": np.array(enc.padded)}
+            assert enc.heights is not None  # BEVEncoder.encode_window always sets them
+            arrays = {
+                "bev": enc.bev,
+                "point_cells": enc.cells,
+                "point_z": enc.heights,
+                "padded": np.array(enc.padded),
+            }
             if enc.motion is not None and enc.point_motion is not None:
                 arrays["motion"] = enc.motion
                 arrays["point_motion"] = enc.point_motion
@@ -323,6 +334,7 @@ class WindowDataset(Dataset[dict[str, Any]]):
         sample: dict[str, Any] = {
             "bev": torch.from_numpy(arrays["bev"]),
             "point_cells": torch.from_numpy(arrays["point_cells"]),
+            "point_z": torch.from_numpy(arrays["point_z"]),
             "meta": {
                 "sequence": seq,
                 "frame": int(self.index.sequences[seq].frame_ids[t]),
@@ -362,17 +374,26 @@ def raw_point_cells(cells: torch.Tensor, meta: Mapping[str, Any]) -> torch.Tenso
     """``(N_raw,) int64`` cell of every point of frame t's ``.bin`` from a sample's
     ``point_cells (N,)`` (its finite points) and ``meta``: points the reader dropped as
     non-finite (``meta["point_kept"]`` False) get -1, like points outside the grid."""
+    return raw_point_values(cells, meta, -1)
+
+
+def raw_point_values(values: torch.Tensor, meta: Mapping[str, Any], fill: float) -> torch.Tensor:
+    """``(N_raw, ...)``: a sample's per-point ``values (N, ...)`` (its finite points: point
+    cells, point heights) spread over every point of frame t's ``.bin`` by ``meta``; points the
+    reader dropped as non-finite (``meta["point_kept"]`` False) get ``fill``."""
     kept = meta.get("point_kept")
     if kept is None:
-        return cells
+        return values
     kept = torch.as_tensor(kept, dtype=torch.bool)
-    if int(kept.sum()) != len(cells):
+    if int(kept.sum()) != len(values):
         raise DataError(
-            f"sequence {meta.get('sequence')} scan {meta.get('frame')}: {len(cells)} point cells "
-            f"for {int(kept.sum())} kept points"
+            f"sequence {meta.get('sequence')} scan {meta.get('frame')}: {len(values)} per-point "
+            f"values for {int(kept.sum())} kept points"
         )
-    full = torch.full((len(kept),), -1, dtype=cells.dtype, device=cells.device)
-    full[kept.to(cells.device)] = cells
+    full = torch.full(
+        (len(kept), *values.shape[1:]), fill, dtype=values.dtype, device=values.device
+    )
+    full[kept.to(values.device)] = values
     return full
 
 
@@ -391,7 +412,8 @@ class WindowCollate:
 
 
 def collate_windows(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Stack samples into a batch dict; per-point arrays stay lists (their lengths differ).
+    """Stack samples into a batch dict; per-point arrays stay lists (their lengths differ):
+    ``point_cells``, ``point_z`` (where every sample has them), ``point_motion``.
 
     Samples without motion labels get an all-ignore (255) label map, and ``has_motion (B,)``
     says which samples carry labels, so mixed batches work. ``motion`` is absent when no sample
@@ -405,6 +427,8 @@ def collate_windows(samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "point_cells": [s["point_cells"] for s in samples],
         "meta": [s["meta"] for s in samples],
     }
+    if all("point_z" in s for s in samples):  # every WindowDataset sample has them
+        batch["point_z"] = [s["point_z"] for s in samples]
     has = torch.tensor(["motion" in s for s in samples])
     if has.any():
         shape = samples[int(torch.nonzero(has)[0])]["motion"].shape

@@ -37,6 +37,14 @@ threshold: 0.5
 # (main job, seeds 0 / 1: 0.699 / 0.709 against 0.688 / 0.713 plain); on real scans it drops the
 # regions the network is nowhere sure of, most false positives (README: "Hysteresis")
 seed_threshold: 0.9
+# back-projection to the points: a point of a moving cell is moving only where it lies more than
+# ground_clearance metres above the lowest point of frame t in the ground_window x ground_window
+# cells about its cell, so the road under and beside a walker stays static (0: every point takes
+# its cell's decision, as in checkpoints made before 2026-12-24). Decode options; BEV cells and
+# bev_iou do not change. 0.05 m and 15 cells (1.5 m at 0.1 m) were the best of those tried on
+# the synthetic validation's point_iou_in_grid (README: "The road under a mover")
+ground_clearance: 0.05
+ground_window: 15
 # outside training, a window whose past frames all repeat frame t (a sequence or stream start)
 # is decoded static: it shows no motion. In the network's forward pass, so in an export too.
 static_without_past: true

@@ -234,8 +234,11 @@ class BEVSemSegTask(Task):
 
     # ------------------------------------------------------------------ deployment
 
-    def point_outputs(self, decoded: Mapping[str, Tensor], cells: Tensor) -> dict[str, Tensor]:
-        """``{"classes": (N,) int64}``: each point's cell class; 255 outside the grid (-1)."""
+    def point_outputs(
+        self, decoded: Mapping[str, Tensor], cells: Tensor, heights: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """``{"classes": (N,) int64}``: each point's cell class; 255 outside the grid (-1).
+        The points' heights are not needed: a class is the cell's."""
         classes = decoded["classes"].long()
         return {"classes": cell_values(classes, cells, self.ignore_index)}
 
