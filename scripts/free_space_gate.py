@@ -16,7 +16,9 @@ the moving probability above which a cell is moving, in the regions its ``seed_t
 keeps: the checkpoint's own, or ``--seed-threshold``), evidence kind, window and evidence
 threshold, the moving IoU, recall and false positives per scan; ``--taus ''`` prints only the
 ungated rows, an operating-point sweep. ``--points`` scores points as ``bevmtl-composite
-score`` does (every labelled point of frame t; points outside the grid are predicted static;
+score`` does (every labelled point of frame t, through the task's ``point_outputs``: its ground
+rule, the checkpoint's ``ground_clearance`` or ``--ground-clearance``; points outside the grid
+are predicted static;
 IoU and recall over the ``--movers`` sequences, false positives over all scans, as
 ``bevmtl-composite score`` pools them); otherwise BEV cells as
 the validation ``bev_iou`` does.
@@ -99,11 +101,14 @@ class Targets:
     """What one window's prediction is scored against: per point of frame t (``cells``: each
     point's flat cell, -1 outside the grid, where it is predicted static) or, with ``cells``
     None, per BEV cell of frame t's grid. ``truth`` and ``labelled``: ``(M,)`` bool, moving and
-    not ignored, ``M`` points or ``H * W`` cells."""
+    not ignored, ``M`` points or ``H * W`` cells. With a ``task``, points take its
+    ``point_outputs`` from their cells and ``heights`` (z [m], frame t): its ground rule too."""
 
     truth: np.ndarray
     labelled: np.ndarray
     cells: np.ndarray | None
+    heights: np.ndarray | None = None
+    task: Any = None
 
     @classmethod
     def of(
@@ -114,30 +119,36 @@ class Targets:
         where: str,
         points: bool,
         ignore_moving: bool = False,
+        task: Any = None,
     ) -> Targets:
         """Frame t's labels of ``window`` (encoded as ``enc``; ``where`` names it in the error
         if it has none): its points' motion labels with ``points``, else the BEV motion
         labels, whose moving cells ``ignore_moving`` ignores (a sequence's first window, as
-        the synthetic default's ``unseen_motion_splits``)."""
+        the synthetic default's ``unseen_motion_splits``). ``task``: the motion task whose
+        back-projection the points take (None: each point its cell's decision)."""
         semantic = window.frames[0].semantic
         if semantic is None or enc.motion is None:
             raise SystemExit(f"{where}: no labels to score against")
         if points:
             motion = label_map.motion(semantic)
-            cells = enc.cells
-        else:
-            motion = enc.motion.reshape(-1).copy()
-            if ignore_moving:
-                motion[motion == MOVING] = IGNORE
-            cells = None
-        return cls(motion == MOVING, motion != IGNORE, cells)
+            return cls(motion == MOVING, motion != IGNORE, enc.cells, enc.heights, task)
+        motion = enc.motion.reshape(-1).copy()
+        if ignore_moving:
+            motion[motion == MOVING] = IGNORE
+        return cls(motion == MOVING, motion != IGNORE, None)
 
     def predicted(self, moving: np.ndarray) -> np.ndarray:
-        """``moving`` ``(H, W)`` bool cells as ``(M,)``: per point (static outside the grid)
-        or the cells themselves."""
+        """``moving`` ``(H, W)`` bool cells as ``(M,)``: per point (static outside the grid;
+        through the task's ``point_outputs`` where there is one) or the cells themselves."""
         flat = moving.reshape(-1)
         if self.cells is None:
             return flat
+        if self.task is not None:
+            heights = None if self.heights is None else torch.from_numpy(self.heights)
+            out = self.task.point_outputs(
+                {"moving": torch.from_numpy(moving)}, torch.from_numpy(self.cells), heights
+            )
+            return np.asarray(out["moving"].numpy(), dtype=bool)
         pred = np.zeros(len(self.cells), dtype=bool)
         inside = self.cells >= 0
         pred[inside] = flat[self.cells[inside]]
@@ -260,22 +271,34 @@ def analysis_arguments(description: str) -> argparse.ArgumentParser:
         help="the motion task's hysteresis (decode option seed_threshold; 0: plain "
         "thresholding); default: the checkpoint's own",
     )
+    p.add_argument(
+        "--ground-clearance",
+        type=float,
+        default=None,
+        help="with --points: the motion task's ground rule (decode option ground_clearance, "
+        "metres; 0: each point its cell's decision); default: the checkpoint's own",
+    )
     return p
 
 
 def load_for_analysis(
-    ckpts: list[Path], tta: str, seed_threshold: float | None = None
+    ckpts: list[Path],
+    tta: str,
+    seed_threshold: float | None = None,
+    ground_clearance: float | None = None,
 ) -> tuple[Any, dict[str, Any], BEVGrid, BEVEncoder]:
     """``(model in eval mode with tta set, stored config, grid, encoder)`` of a checkpoint, or
     of several as their ensemble (``load_model``: trained alike, decoded as the first): the
     grid, channels and label rule it was trained with, as ``bevmtl-eval`` uses them, and its
-    motion task's ``seed_threshold`` unless one is given; one torch thread (the windows come
-    one at a time)."""
+    motion task's ``seed_threshold`` and ``ground_clearance`` unless given; one torch thread
+    (the windows come one at a time)."""
     torch.set_num_threads(1)
     model, cfg = load_model(ckpts if len(ckpts) > 1 else ckpts[0])
     model.eval()
-    if seed_threshold is not None:
-        model.set_decode_options({"motion": {"seed_threshold": seed_threshold}})
+    given = {"seed_threshold": seed_threshold, "ground_clearance": ground_clearance}
+    options = {k: v for k, v in given.items() if v is not None}
+    if options:
+        model.set_decode_options({"motion": options})
     grid = grid_from_config(cfg, str(ckpts[0]))
     model.set_test_time_augmentation(tta, grid)
     data = cfg.get("data", {})
@@ -305,7 +328,9 @@ def main() -> None:
                 rows += instance_rows(load_window(seq, t, 3), grid)
         print_instances(rows)
         return
-    model, cfg, grid, encoder = load_for_analysis(args.ckpt, args.tta, args.seed_threshold)
+    model, cfg, grid, encoder = load_for_analysis(
+        args.ckpt, args.tta, args.seed_threshold, args.ground_clearance
+    )
     data = cfg.get("data", {})
     label_map = MotionLabelMap.default()
     windows = [int(k) for k in args.windows.split(",") if k] or [0]
@@ -324,7 +349,8 @@ def main() -> None:
             enc = encoder.encode_window(window, label_map)
             with torch.no_grad():
                 raw = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]
-            target = Targets.of(window, enc, label_map, f"{name} window {t}", args.points)
+            where = f"{name} window {t}"
+            target = Targets.of(window, enc, label_map, where, args.points, task=task)
             counts = evidence_counts(window, grid, enc.cells) if len(taus) > 1 else {}
             for thr in thresholds:
                 task.set_decode_options({"threshold": thr})

@@ -10,9 +10,11 @@ differences scores the same; one that reads absolute heights or remission does n
 Decoded by the motion task itself (``Task.decode``: its threshold and ``seed_threshold``
 hysteresis, or ``--seed-threshold``; windows without a past are static, as the task's forward
 makes them with ``static_without_past``). Scored as ``bevmtl-composite score`` does with
-``--points`` (moving IoU and recall pooled over the ``--movers`` sequences, false-positive
-points per scan over every sequence, inside the encoder's grid), else in BEV cells with the
-moving labels of each sequence's first window ignored.
+``--points`` (points take the task's ``point_outputs``: its ground rule, the checkpoint's
+``ground_clearance`` or ``--ground-clearance``; moving IoU and recall pooled over the
+``--movers`` sequences, false-positive points per scan over every sequence, inside the
+encoder's grid), else in BEV cells with the moving labels of each sequence's first window
+ignored.
 
     .venv/bin/python scripts/input_shift.py CKPT data/real_composite \\
         00,01,02,03,04,05,06,07 --points --movers 00,01,02,03 --dz 0,0.1,-0.1 --remission 1
@@ -55,7 +57,9 @@ def main() -> None:
     p.add_argument("--dz", default="0,0.1,-0.1", help="z shifts [m], comma-separated")
     p.add_argument("--remission", default="1", help="remission scales, comma-separated")
     args = p.parse_args()
-    model, cfg, _, encoder = load_for_analysis(args.ckpt, args.tta, args.seed_threshold)
+    model, cfg, _, encoder = load_for_analysis(
+        args.ckpt, args.tta, args.seed_threshold, args.ground_clearance
+    )
     task = model.tasks["motion"]
     num_frames = int(cfg.get("data", {}).get("num_frames", 3))
     label_map = MotionLabelMap.default()
@@ -78,7 +82,7 @@ def main() -> None:
                     raw = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]
                 moving = task.decode(raw)["moving"][0].numpy()
                 where = f"{name} window {t}"
-                target = Targets.of(window, enc, label_map, where, args.points, t == 0)
+                target = Targets.of(window, enc, label_map, where, args.points, t == 0, task)
                 counted.add(target.predicted(moving), target, movers is None or name in movers)
         print(f"| {dz:+g} | {scale:g} |" + counted.cells(), flush=True)
 

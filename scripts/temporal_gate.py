@@ -14,7 +14,9 @@ instead: a connected region of cells with ``p_t`` above the threshold is moving 
 a cell with ``p_t > S`` that window t-1 calls moving too (``max_k(p_(t-1))`` above the
 threshold); with k = 0 that is the task's own decoding (``grow_from_seeds``).
 
-Scored as ``bevmtl-composite score`` does with ``--points`` (moving IoU and recall pooled over
+Scored as ``bevmtl-composite score`` does with ``--points`` (points take the task's
+``point_outputs``: its ground rule, the checkpoint's ``ground_clearance`` or
+``--ground-clearance``; moving IoU and recall pooled over
 the ``--movers`` sequences, false-positive points per scan over every sequence, inside the
 encoder's grid), else in BEV cells with the moving labels of each sequence's first window
 ignored (the synthetic default's ``unseen_motion_splits``).
@@ -77,8 +79,11 @@ def main() -> None:
     p.add_argument("--windows", default="0,7,15,21", help="k (cells); 0: no temporal gate")
     p.add_argument("--thresholds", default="0.5,0.7,0.9", help="moving-probability thresholds")
     args = p.parse_args()
-    model, cfg, grid, encoder = load_for_analysis(args.ckpt, args.tta, args.seed_threshold)
-    seed = float(model.tasks["motion"].seed_threshold)
+    model, cfg, grid, encoder = load_for_analysis(
+        args.ckpt, args.tta, args.seed_threshold, args.ground_clearance
+    )
+    task = model.tasks["motion"]
+    seed = float(task.seed_threshold)
     data = cfg.get("data", {})
     label_map = MotionLabelMap.default()
     ks = [int(k) for k in args.windows.split(",")]
@@ -99,7 +104,7 @@ def main() -> None:
             carried = None if previous is None or t < 2 else carry_forward(*previous, pose, grid)
             previous = (prob, pose)
             where = f"{name} window {t}"
-            target = Targets.of(window, enc, label_map, where, args.points, ignore_moving=t == 0)
+            target = Targets.of(window, enc, label_map, where, args.points, t == 0, task)
             for k in ks:
                 widened = None
                 if k > 0 and carried is not None:

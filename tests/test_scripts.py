@@ -65,6 +65,25 @@ def test_tally_pools_as_the_composite_score(free_space_gate: ModuleType) -> None
     assert fsg.Tally().cells() == " 0.000 | 0.000 | 0.0 |"  # nothing counted: no division
 
 
+def test_targets_back_project_through_the_task(free_space_gate: ModuleType) -> None:
+    """With a task, points take its ``point_outputs``: its ground rule keeps the road under a
+    moving cell static (0.10 m above the lowest point within 3 x 3 cells, clearance 0.15)."""
+    import torch
+
+    from bevmtl.tasks import MotionSegTask
+
+    task = MotionSegTask(torch.nn.Identity(), ground_clearance=0.15, ground_window=3)
+    cells = np.array([4, 4, 0, -1])
+    heights = np.array([-1.7, -1.0, -1.8, 0.0], dtype=np.float32)
+    truth = np.array([False, True, False, False])
+    target = free_space_gate.Targets(truth, np.ones(4, dtype=bool), cells, heights, task)
+    moving = np.zeros((3, 3), dtype=bool)
+    moving[1, 1] = True
+    assert target.predicted(moving).tolist() == [False, True, False, False]
+    cellwise = free_space_gate.Targets(truth, np.ones(4, dtype=bool), cells, heights)
+    assert cellwise.predicted(moving).tolist() == [True, True, False, False]
+
+
 def test_targets_of_points_and_of_cells(free_space_gate: ModuleType) -> None:
     from bevmtl.data.bev import EncodedWindow
     from bevmtl.data.labels import MotionLabelMap
