@@ -93,6 +93,8 @@ def height_above_floor(heights: Tensor, cells: Tensor, shape: Sequence[int], win
     """
     if heights.shape != cells.shape:
         raise ValueError(f"heights {tuple(heights.shape)} vs cells {tuple(cells.shape)}")
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"the floor's window must be an odd count of cells >= 1, got {window}")
     h, w = int(shape[0]), int(shape[1])
     z = heights.to(device=cells.device, dtype=torch.float32)
     inside = (cells >= 0) & torch.isfinite(z)

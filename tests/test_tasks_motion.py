@@ -185,6 +185,8 @@ def test_height_above_floor_by_hand():
     np.testing.assert_allclose(near[:5].numpy(), [0.10, 0.80, 1.60, 0.0, 0.0], atol=1e-6)
     with pytest.raises(ValueError, match="heights"):
         height_above_floor(GROUND_Z[:3], GROUND_CELLS, (3, 3), window=3)
+    with pytest.raises(ValueError, match="odd count of cells >= 1, got 4"):
+        height_above_floor(GROUND_Z, GROUND_CELLS, (3, 3), window=4)
 
 
 @pytest.mark.parametrize("window", [1, 3, 5, 9, 15, 31])
