@@ -38,7 +38,8 @@ from __future__ import annotations
 
 import argparse
 from collections import defaultdict
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -281,33 +282,93 @@ def analysis_arguments(description: str) -> argparse.ArgumentParser:
     return p
 
 
-def load_for_analysis(
-    ckpts: list[Path],
-    tta: str,
-    seed_threshold: float | None = None,
-    ground_clearance: float | None = None,
-) -> tuple[Any, dict[str, Any], BEVGrid, BEVEncoder]:
-    """``(model in eval mode with tta set, stored config, grid, encoder)`` of a checkpoint, or
-    of several as their ensemble (``load_model``: trained alike, decoded as the first): the
-    grid, channels and label rule it was trained with, as ``bevmtl-eval`` uses them, and its
-    motion task's ``seed_threshold`` and ``ground_clearance`` unless given; one torch thread
-    (the windows come one at a time)."""
-    torch.set_num_threads(1)
-    model, cfg = load_model(ckpts if len(ckpts) > 1 else ckpts[0])
-    model.eval()
-    given = {"seed_threshold": seed_threshold, "ground_clearance": ground_clearance}
-    options = {k: v for k, v in given.items() if v is not None}
-    if options:
-        model.set_decode_options({"motion": options})
-    grid = grid_from_config(cfg, str(ckpts[0]))
-    model.set_test_time_augmentation(tta, grid)
-    data = cfg.get("data", {})
-    encoder = BEVEncoder(
-        grid=grid,
-        channels=data.get("channels", ("max_height",)),
-        label_rule=data.get("label_rule", "any"),
-    )
-    return model, cfg, grid, encoder
+@dataclass(frozen=True)
+class ScoredWindow:
+    """One window of an analysis: sequence ``name``, position ``t``, the window, its encoding,
+    the motion task's raw outputs (``{"logits": (1, 2, H, W)}``, the model's forward, so a
+    window without a past is static), what it is scored against, and whether its sequence is
+    one the IoU is pooled over."""
+
+    name: str
+    t: int
+    window: Window
+    enc: EncodedWindow
+    raw: dict[str, torch.Tensor]
+    target: Targets
+    pooled: bool
+
+
+@dataclass
+class Analysis:
+    """A checkpoint (or several, as their ensemble) run over the windows the arguments name
+    (``analysis_arguments``), as ``bevmtl-eval`` runs it: the grid, channels and label rule it
+    was trained with, its motion task's ``seed_threshold`` and ``ground_clearance`` unless the
+    arguments give them; one torch thread (the windows come one at a time)."""
+
+    model: Any
+    cfg: dict[str, Any]
+    grid: BEVGrid
+    encoder: BEVEncoder
+    root: Path
+    sequences: list[str]
+    points: bool
+    movers: set[str] | None
+    label_map: MotionLabelMap = field(default_factory=MotionLabelMap.default)
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> Analysis:
+        torch.set_num_threads(1)
+        ckpts: list[Path] = args.ckpt
+        model, cfg = load_model(ckpts if len(ckpts) > 1 else ckpts[0])
+        model.eval()
+        given = {"seed_threshold": args.seed_threshold, "ground_clearance": args.ground_clearance}
+        options = {k: v for k, v in given.items() if v is not None}
+        if options:
+            model.set_decode_options({"motion": options})
+        grid = grid_from_config(cfg, str(ckpts[0]))
+        model.set_test_time_augmentation(args.tta, grid)
+        data = cfg.get("data", {})
+        encoder = BEVEncoder(
+            grid=grid,
+            channels=data.get("channels", ("max_height",)),
+            label_rule=data.get("label_rule", "any"),
+        )
+        movers = set(args.movers.split(",")) if args.movers else None
+        return cls(
+            model, cfg, grid, encoder, args.root, args.sequences.split(","), args.points, movers
+        )
+
+    @property
+    def task(self) -> Any:
+        """The model's motion task (its decode options are the analysis' operating point)."""
+        return self.model.tasks["motion"]
+
+    def windows(
+        self, ignore_first: bool = True, change: Callable[[Window], Window] | None = None
+    ) -> Iterator[ScoredWindow]:
+        """Every window of the sequences in order, ``change`` applied before encoding; with
+        ``ignore_first`` a sequence's first window's moving cells are ignored (cells only)."""
+        num_frames = int(self.cfg.get("data", {}).get("num_frames", 3))
+        for name in self.sequences:
+            seq = SemanticKITTISequence(self.root / "sequences" / name)
+            for t in range(len(seq)):
+                window = load_window(seq, t, num_frames)
+                if change is not None:
+                    window = change(window)
+                enc = self.encoder.encode_window(window, self.label_map)
+                with torch.no_grad():
+                    raw = self.model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]
+                target = Targets.of(
+                    window,
+                    enc,
+                    self.label_map,
+                    f"{name} window {t}",
+                    self.points,
+                    ignore_first and t == 0,
+                    self.task,
+                )
+                pooled = self.movers is None or name in self.movers
+                yield ScoredWindow(name, t, window, enc, raw, target, pooled)
 
 
 def main() -> None:
@@ -328,43 +389,30 @@ def main() -> None:
                 rows += instance_rows(load_window(seq, t, 3), grid)
         print_instances(rows)
         return
-    model, cfg, grid, encoder = load_for_analysis(
-        args.ckpt, args.tta, args.seed_threshold, args.ground_clearance
-    )
-    data = cfg.get("data", {})
-    label_map = MotionLabelMap.default()
+    run = Analysis.from_args(args)
     windows = [int(k) for k in args.windows.split(",") if k] or [0]
     taus = [0.0] + [float(t) for t in args.taus.split(",") if t]
     thresholds = [float(t) for t in args.thresholds.split(",")]
-    movers = set(args.movers.split(",")) if args.movers else None
-    task = model.tasks["motion"]
+    task = run.task
     # (threshold, kind, k, tau) -> counts; false positives over every window, the rest over
     # the --movers sequences (the twins hold the background's own road user, whose points the
-    # IoU leaves to the sequences it is pooled over, as bevmtl-composite does)
+    # IoU leaves to the sequences it is pooled over, as bevmtl-composite does); a sequence's
+    # first window is scored as it is (this script's tables always did)
     tally: dict[tuple[float, str, int, float], Tally] = defaultdict(Tally)
-    for name in args.sequences.split(","):
-        seq = SemanticKITTISequence(args.root / "sequences" / name)
-        for t in range(len(seq)):
-            window = load_window(seq, t, int(data.get("num_frames", 3)))
-            enc = encoder.encode_window(window, label_map)
-            with torch.no_grad():
-                raw = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]
-            where = f"{name} window {t}"
-            target = Targets.of(window, enc, label_map, where, args.points, task=task)
-            counts = evidence_counts(window, grid, enc.cells) if len(taus) > 1 else {}
-            for thr in thresholds:
-                task.set_decode_options({"threshold": thr})
-                moving = task.decode(raw)["moving"][0].numpy()
-                gates = [
-                    (kind, k, component_evidence(moving, seen, points, k))
-                    for kind, (seen, points) in counts.items()
-                    for k in windows
-                ] or [("one-way", windows[0], np.ones(moving.shape))]
-                for kind, k, ev in gates:
-                    for tau in taus:
-                        kept = moving & (ev >= tau) if tau > 0 else moving
-                        pooled = movers is None or name in movers
-                        tally[(thr, kind, k, tau)].add(target.predicted(kept), target, pooled)
+    for w in run.windows(ignore_first=False):
+        counts = evidence_counts(w.window, run.grid, w.enc.cells) if len(taus) > 1 else {}
+        for thr in thresholds:
+            task.set_decode_options({"threshold": thr})
+            moving = task.decode(w.raw)["moving"][0].numpy()
+            gates = [
+                (kind, k, component_evidence(moving, seen, points, k))
+                for kind, (seen, points) in counts.items()
+                for k in windows
+            ] or [("one-way", windows[0], np.ones(moving.shape))]
+            for kind, k, ev in gates:
+                for tau in taus:
+                    kept = moving & (ev >= tau) if tau > 0 else moving
+                    tally[(thr, kind, k, tau)].add(w.target.predicted(kept), w.target, w.pooled)
     unit = "points" if args.points else "cells"
     print(f"| threshold | evidence | window k | tau | moving IoU | recall | FP {unit} per scan |")
     print("|---|---|---|---|---|---|---|")

@@ -23,18 +23,12 @@ ignored.
 from __future__ import annotations
 
 from dataclasses import replace
+from functools import partial
 
 import numpy as np
-import torch
-from free_space_gate import (  # scripts/, beside this one
-    Tally,
-    Targets,
-    analysis_arguments,
-    load_for_analysis,
-)
+from free_space_gate import Analysis, Tally, analysis_arguments  # scripts/, beside this one
 
-from bevmtl.data.labels import MotionLabelMap
-from bevmtl.data.semantickitti import Frame, SemanticKITTISequence, Window, load_window
+from bevmtl.data.semantickitti import Frame, Window
 
 
 def changed(window: Window, dz: float, remission: float) -> Window:
@@ -57,13 +51,8 @@ def main() -> None:
     p.add_argument("--dz", default="0,0.1,-0.1", help="z shifts [m], comma-separated")
     p.add_argument("--remission", default="1", help="remission scales, comma-separated")
     args = p.parse_args()
-    model, cfg, _, encoder = load_for_analysis(
-        args.ckpt, args.tta, args.seed_threshold, args.ground_clearance
-    )
-    task = model.tasks["motion"]
-    num_frames = int(cfg.get("data", {}).get("num_frames", 3))
-    label_map = MotionLabelMap.default()
-    movers = set(args.movers.split(",")) if args.movers else None
+    run = Analysis.from_args(args)
+    task = run.task
     changes = [
         (float(dz), float(s)) for dz in args.dz.split(",") for s in args.remission.split(",")
     ]
@@ -73,17 +62,10 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for dz, scale in changes:
         counted = Tally()
-        for name in args.sequences.split(","):
-            seq = SemanticKITTISequence(args.root / "sequences" / name)
-            for t in range(len(seq)):
-                window = changed(load_window(seq, t, num_frames), dz, scale)
-                enc = encoder.encode_window(window, label_map)
-                with torch.no_grad():  # the forward makes a window without a past static
-                    raw = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]
-                moving = task.decode(raw)["moving"][0].numpy()
-                where = f"{name} window {t}"
-                target = Targets.of(window, enc, label_map, where, args.points, t == 0, task)
-                counted.add(target.predicted(moving), target, movers is None or name in movers)
+        # the forward makes a window without a past static
+        for w in run.windows(change=partial(changed, dz=dz, remission=scale)):
+            moving = task.decode(w.raw)["moving"][0].numpy()
+            counted.add(w.target.predicted(moving), w.target, w.pooled)
         print(f"| {dz:+g} | {scale:g} |" + counted.cells(), flush=True)
 
 

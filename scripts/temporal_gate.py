@@ -35,17 +35,10 @@ from collections import defaultdict
 import numpy as np
 import numpy.typing as npt
 import torch
-from free_space_gate import (  # scripts/, beside this one
-    Tally,
-    Targets,
-    analysis_arguments,
-    load_for_analysis,
-)
+from free_space_gate import Analysis, Tally, analysis_arguments  # scripts/, beside this one
 from scipy import ndimage
 
-from bevmtl.data.labels import MotionLabelMap
 from bevmtl.data.motion import relative_transform
-from bevmtl.data.semantickitti import SemanticKITTISequence, load_window
 from bevmtl.geometry import BEVGrid
 from bevmtl.tasks.motion import grow_from_seeds
 
@@ -79,48 +72,35 @@ def main() -> None:
     p.add_argument("--windows", default="0,7,15,21", help="k (cells); 0: no temporal gate")
     p.add_argument("--thresholds", default="0.5,0.7,0.9", help="moving-probability thresholds")
     args = p.parse_args()
-    model, cfg, grid, encoder = load_for_analysis(
-        args.ckpt, args.tta, args.seed_threshold, args.ground_clearance
-    )
-    task = model.tasks["motion"]
-    seed = float(task.seed_threshold)
-    data = cfg.get("data", {})
-    label_map = MotionLabelMap.default()
+    run = Analysis.from_args(args)
+    seed = float(run.task.seed_threshold)
     ks = [int(k) for k in args.windows.split(",")]
     thresholds = [float(t) for t in args.thresholds.split(",")]
-    movers = set(args.movers.split(",")) if args.movers else None
     # (threshold, k) -> counts; false positives over every window, the rest over --movers
     tally: dict[tuple[float, int], Tally] = defaultdict(Tally)
-    for name in args.sequences.split(","):
-        seq = SemanticKITTISequence(args.root / "sequences" / name)
-        previous: tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]] | None = None
-        for t in range(len(seq)):
-            window = load_window(seq, t, int(data.get("num_frames", 3)))
-            enc = encoder.encode_window(window, label_map)
-            with torch.no_grad():
-                logits = model({"bev": torch.from_numpy(enc.bev)[None]})["motion"]["logits"]
-            prob = torch.softmax(logits.float(), dim=1)[0, 1].numpy()
-            pose = np.asarray(window.poses[0], dtype=np.float64)
-            carried = None if previous is None or t < 2 else carry_forward(*previous, pose, grid)
-            previous = (prob, pose)
-            where = f"{name} window {t}"
-            target = Targets.of(window, enc, label_map, where, args.points, t == 0, task)
-            for k in ks:
-                widened = None
-                if k > 0 and carried is not None:
-                    widened = ndimage.maximum_filter(carried, size=k)
-                for thr in thresholds:
-                    if seed > thr:  # hysteresis: the previous window must agree on a seed
-                        seeds = prob > seed
-                        if widened is not None:
-                            seeds &= widened > thr
-                        region = torch.from_numpy(prob > thr)[None]
-                        moving = grow_from_seeds(torch.from_numpy(seeds)[None], region)[0].numpy()
-                    else:
-                        gated = prob if widened is None else np.minimum(prob, widened)
-                        moving = gated > thr
-                    pooled = movers is None or name in movers
-                    tally[(thr, k)].add(target.predicted(moving), target, pooled)
+    previous: tuple[npt.NDArray[np.float32], npt.NDArray[np.float64]] | None = None
+    for w in run.windows():
+        prob = torch.softmax(w.raw["logits"].float(), dim=1)[0, 1].numpy()
+        pose = np.asarray(w.window.poses[0], dtype=np.float64)
+        carried = None
+        if previous is not None and w.t >= 2:  # t - 1 of the same sequence
+            carried = carry_forward(*previous, pose, run.grid)
+        previous = (prob, pose)
+        for k in ks:
+            widened = None
+            if k > 0 and carried is not None:
+                widened = ndimage.maximum_filter(carried, size=k)
+            for thr in thresholds:
+                if seed > thr:  # hysteresis: the previous window must agree on a seed
+                    seeds = prob > seed
+                    if widened is not None:
+                        seeds &= widened > thr
+                    region = torch.from_numpy(prob > thr)[None]
+                    moving = grow_from_seeds(torch.from_numpy(seeds)[None], region)[0].numpy()
+                else:
+                    gated = prob if widened is None else np.minimum(prob, widened)
+                    moving = gated > thr
+                tally[(thr, k)].add(w.target.predicted(moving), w.target, w.pooled)
     unit = "points" if args.points else "cells"
     print(f"seed threshold {seed:g}" + (" (hysteresis where above the threshold)" if seed else ""))
     print(f"| threshold | k (cells) | moving IoU | recall | FP {unit} per scan |")
