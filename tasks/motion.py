@@ -54,6 +54,7 @@ __all__ = [
     "cell_frequencies",
     "grow_from_seeds",
     "height_above_floor",
+    "point_predictions",
     "points_from_cells",
 ]
 
@@ -246,11 +247,13 @@ class PointMovingIoU(_MovingConfusion):
     """Dataset-level moving IoU over the labelled points of frame t.
 
     ``update(preds, point_cells, point_motion, point_z=None, ground_clearance=0,
-    ground_window=15)``: ``preds`` ``(B, H, W)`` bool mask or ``(B, 2, H, W)`` logits;
-    ``point_cells`` B tensors ``(N_i,) int64`` (-1 outside the grid); ``point_motion`` B tensors
-    ``(N_i,)`` 0/1/255 (a ``None`` entry skips that sample); ``point_z`` B tensors ``(N_i,)``
-    z [m], for ``points_from_cells``' ground rule (the task passes its decode options). Points
-    outside the grid are predicted static, or dropped with ``in_grid_only``.
+    ground_window=15)``: ``preds`` ``(B, H, W)`` bool mask or ``(B, 2, H, W)`` logits, or B
+    per-point predictions that ``point_predictions`` made already (the task shares one
+    back-projection between its two point metrics); ``point_cells`` B tensors ``(N_i,) int64``
+    (-1 outside the grid); ``point_motion`` B tensors ``(N_i,)`` 0/1/255 (a ``None`` entry
+    skips that sample); ``point_z`` B tensors ``(N_i,)`` z [m], for ``points_from_cells``'
+    ground rule (the task passes its decode options). Points outside the grid are predicted
+    static, or dropped with ``in_grid_only``.
 
     Attributes:
         confmat: ``(2, 2) int64`` counts ``[gt, pred]`` (summed across processes).
@@ -264,36 +267,65 @@ class PointMovingIoU(_MovingConfusion):
 
     def update(
         self,
-        preds: Tensor,
+        preds: Tensor | Sequence[Tensor | None],
         point_cells: Sequence[Tensor],
         point_motion: Sequence[Tensor | None],
         point_z: Sequence[Tensor] | None = None,
         ground_clearance: float = 0.0,
         ground_window: int = 15,
     ) -> None:
-        moving = _predicted_moving(preds)
-        if len(point_cells) != moving.shape[0] or len(point_motion) != moving.shape[0]:
-            raise ValueError(
-                f"{moving.shape[0]} frames but {len(point_cells)} point_cells and "
-                f"{len(point_motion)} point_motion entries"
+        if isinstance(preds, Tensor):
+            points = point_predictions(
+                preds, point_cells, point_motion, point_z, ground_clearance, ground_window
             )
-        if point_z is not None and len(point_z) != moving.shape[0]:
-            raise ValueError(f"{moving.shape[0]} frames but {len(point_z)} point_z entries")
-        heights: Sequence[Tensor | None] = point_z if point_z is not None else [None] * len(moving)
-        for mask, cells, labels, z in zip(moving, point_cells, point_motion, heights, strict=True):
-            if labels is None:
-                continue
-            cells = cells.to(mask.device)
-            labels = labels.to(mask.device)
-            if cells.shape != labels.shape:
+        else:  # back-projected already (point_predictions), shared by several point metrics
+            points = list(preds)
+            if len(points) != len(point_cells) or len(points) != len(point_motion):
                 raise ValueError(
-                    f"point_cells {tuple(cells.shape)} vs labels {tuple(labels.shape)}"
+                    f"{len(points)} point predictions but {len(point_cells)} point_cells and "
+                    f"{len(point_motion)} point_motion entries"
                 )
-            pred = points_from_cells(mask, cells, z, ground_clearance, ground_window)
+        for pred, cells, labels in zip(points, point_cells, point_motion, strict=True):
+            if pred is None or labels is None:
+                continue
+            labels = labels.to(pred.device)
             valid = labels != self.ignore_index
             if self.in_grid_only:
-                valid = valid & (cells >= 0)
+                valid = valid & (cells.to(pred.device) >= 0)
             self.confmat += _confusion(labels[valid], pred[valid])
+
+
+def point_predictions(
+    preds: Tensor,
+    point_cells: Sequence[Tensor],
+    point_motion: Sequence[Tensor | None],
+    point_z: Sequence[Tensor] | None = None,
+    ground_clearance: float = 0.0,
+    ground_window: int = 15,
+) -> list[Tensor | None]:
+    """Per sample ``(N_i,) bool`` point predictions (``points_from_cells``, with the ground rule
+    where ``ground_clearance`` > 0) of ``preds`` (``(B, H, W)`` mask or ``(B, 2, H, W)``
+    logits), ``None`` for a sample without labels; ``ValueError`` for lists of another length
+    or cells that do not match their labels."""
+    moving = _predicted_moving(preds)
+    if len(point_cells) != moving.shape[0] or len(point_motion) != moving.shape[0]:
+        raise ValueError(
+            f"{moving.shape[0]} frames but {len(point_cells)} point_cells and "
+            f"{len(point_motion)} point_motion entries"
+        )
+    if point_z is not None and len(point_z) != moving.shape[0]:
+        raise ValueError(f"{moving.shape[0]} frames but {len(point_z)} point_z entries")
+    heights: Sequence[Tensor | None] = point_z if point_z is not None else [None] * len(moving)
+    out: list[Tensor | None] = []
+    for mask, cells, labels, z in zip(moving, point_cells, point_motion, heights, strict=True):
+        if labels is None:
+            out.append(None)
+            continue
+        cells = cells.to(mask.device)
+        if cells.shape != labels.shape:
+            raise ValueError(f"point_cells {tuple(cells.shape)} vs labels {tuple(labels.shape)}")
+        out.append(points_from_cells(mask, cells, z, ground_clearance, ground_window))
+    return out
 
 
 def _metric_collection() -> MetricCollection:
@@ -561,15 +593,12 @@ class MotionSegTask(Task):
         metrics["bev_iou"].update(moving, target)
         metrics["bev_iou_skip_empty"].update(moving, target)
         if targets.get("point_cells") is not None and targets.get("point_motion") is not None:
+            cells, labels = targets["point_cells"], targets["point_motion"]
+            points = point_predictions(  # once for both point metrics
+                moving, cells, labels, targets.get("point_z"), *self._ground_rule()
+            )
             for key in ("point_iou", "point_iou_in_grid"):
-                metrics[key].update(
-                    moving,
-                    targets["point_cells"],
-                    targets["point_motion"],
-                    targets.get("point_z"),
-                    self.ground_clearance,
-                    self.ground_window,
-                )
+                metrics[key].update(points, cells, labels)
 
     @property
     def threshold(self) -> float:
@@ -613,6 +642,10 @@ class MotionSegTask(Task):
                 f"MotionSegTask.ground_window must be an odd count >= 1, got {value!r}"
             )
         self._ground_window = int(value)
+
+    def _ground_rule(self) -> tuple[float, int]:
+        """``(ground_clearance, ground_window)``, as ``points_from_cells`` takes them."""
+        return self.ground_clearance, self.ground_window
 
     def decode_options(self) -> dict[str, Any]:
         return {
@@ -682,10 +715,9 @@ class MotionSegTask(Task):
         """``{"moving": (N,) bool}``: each point's cell decision (static outside the grid),
         with the ground rule where ``ground_clearance`` > 0 (``points_from_cells``; it needs
         ``heights (N,)``, z [m] in frame t's LiDAR frame)."""
-        moving = points_from_cells(
-            decoded["moving"], cells, heights, self.ground_clearance, self.ground_window
-        )
-        return {"moving": moving}
+        return {
+            "moving": points_from_cells(decoded["moving"], cells, heights, *self._ground_rule())
+        }
 
     def write_predictions(
         self,
