@@ -313,6 +313,28 @@ def test_real_seq08_statistics(seq08: Path) -> None:
     assert s.height_labels is not None and s.height_labels.n > 10000
 
 
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_the_default_synthetic_sample_meets_every_goal(kitti00: Path, seq08: Path) -> None:
+    """What the README claims of the generator: the report's default sample (``--sequences``
+    and ``--frames`` defaults, ``SynthConfig`` defaults) passes every scored row against both
+    shared real folders."""
+    import tempfile
+
+    from bevmtl.data.synth import generate_dataset
+
+    with tempfile.TemporaryDirectory() as tmp:
+        generate_dataset(tmp, cli.synth_config([], None))
+        synthetic = pool(
+            [dataset_statistics(p) for p in sorted((Path(tmp) / "sequences").iterdir())], "s"
+        )
+    for real in (kitti00, seq08):
+        rows = compare(synthetic, dataset_statistics(real))
+        scored = [r for r in rows if r.passed is not None]
+        assert len(scored) >= 7, real
+        assert all(r.passed for r in scored), [(r.statistic, r.score) for r in scored]
+
+
 # ============================================================================ CLI
 
 

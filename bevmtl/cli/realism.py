@@ -6,9 +6,10 @@ Example::
     bevmtl-bench realism --real data/kitti/sequences/00 --synthetic data/synth/sequences/00
     bevmtl-bench realism --set num_azimuth=2170 --set dropout=0.01 --json realism.json
 
-Without ``--synthetic`` short sequences (``--sequences``, default 3, of ``--frames``, default 6
+Without ``--synthetic`` short sequences (``--sequences``, default 8, of ``--frames``, default 6
 scans; each sequence is another street and another car, so one sequence alone is a noisy
-sample) are generated with the default ``SynthConfig`` (changed by ``--set FIELD=VALUE``) in a
+sample: three held so few cars that the vehicle remission histogram hung on their few paint
+colours) are generated with the default ``SynthConfig`` (changed by ``--set FIELD=VALUE``) in a
 temporary folder and pooled. Without ``--real`` the shared real folders beside the repository
 are used (``../shared/data/kitti-odometry-seq00/sequences/00`` and
 ``../shared/data/semantickitti-seq08-pair/sequences/08``). One markdown table per real folder
@@ -43,8 +44,10 @@ __all__ = ["DEFAULT_FRAMES", "DEFAULT_SEQUENCES", "build_parser", "default_real_
 PROG = "bevmtl-bench realism"
 #: Scans of each generated synthetic sequence when ``--frames`` is not given.
 DEFAULT_FRAMES = 6
-#: Generated synthetic sequences when ``--sequences`` is not given.
-DEFAULT_SEQUENCES = 3
+#: Generated synthetic sequences when ``--sequences`` is not given: each street holds a few
+#: cars of one paint each, and three streets' cars scored the vehicle remission histogram
+#: against SemanticKITTI's 0.776, eight 0.820 and twelve 0.825.
+DEFAULT_SEQUENCES = 8
 #: The shared real sequences, relative to the folder holding the repository.
 _SHARED_REAL = (
     Path("shared/data/kitti-odometry-seq00/sequences/00"),
