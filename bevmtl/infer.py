@@ -370,6 +370,7 @@ class StreamingPredictor:
                 for name, task in self.tasks.items():
                     outputs = {k: torch.from_numpy(raw[n]) for k, n in self.groups[name].items()}
                     one = {k: v[0] for k, v in task.decode(outputs).items()}
+                    one = task.refine(one, cell_index, point_z)
                     decoded[name] = {k: v.numpy() for k, v in one.items()}
                     points_out[name] = {
                         k: v.numpy()

@@ -1,12 +1,12 @@
 """Pictures of a model's tasks, reached only through the Task contract (``tasks/base.py``).
 
 ``decode_sample`` runs the model on one window and decodes every task (``Task.decode``, then
-``one_sample``); ``draw_tasks`` asks every task for its ``Drawing`` of the window
-(``Task.draw``: panels and boxes); ``combine`` joins them for one figure (panel titles prefixed
-with the task name when the model has several tasks). ``outline_boxes`` draws boxes into a
-raster image (TensorBoard images and GIFs, where there are no matplotlib axes to plot on).
-``bevmtl-viz`` and ``BEVImageLogger`` draw with these, so a plugin task appears in both without
-a change here.
+``one_sample`` and ``Task.refine`` with the window's points); ``draw_tasks`` asks every task for
+its ``Drawing`` of the window (``Task.draw``: panels and boxes); ``combine`` joins them for one
+figure (panel titles prefixed with the task name when the model has several tasks).
+``outline_boxes`` draws boxes into a raster image (TensorBoard images and GIFs, where there are
+no matplotlib axes to plot on). ``bevmtl-viz`` and ``BEVImageLogger`` draw with these, so a
+plugin task appears in both without a change here.
 
 Panels are what the tasks return: ``(H, W, 3) uint8`` images on the grid, drawn with
 ``bevmtl.viz`` (forward up, as ``bevmtl.viz.mask_rgb`` and ``frames_rgb`` make them).
@@ -53,16 +53,20 @@ def decode_sample(model: MultiTaskModel, sample: Mapping[str, Any]) -> dict[str,
         sample: a window with ``bev (T, C, H, W)``.
 
     Returns:
-        ``{task: one_sample(task.decode(raw), 0)}``.
+        ``{task: one_sample(task.decode(raw), 0)}``, refined (``Task.refine``) by the sample's
+        ``point_cells`` and ``point_z`` where it has them.
     """
     from bevmtl.tasks.base import one_sample
 
     with torch.inference_mode():
         raw = model({"bev": sample["bev"][None].to(model.device)})
-        return {
-            name: {k: v.cpu() for k, v in one_sample(task.decode(raw[name]), 0).items()}
-            for name, task in model.named_tasks()
-        }
+        out = {}
+        for name, task in model.named_tasks():
+            one = {k: v.cpu() for k, v in one_sample(task.decode(raw[name]), 0).items()}
+            if sample.get("point_cells") is not None:
+                one = task.refine(one, sample["point_cells"], sample.get("point_z"))
+            out[name] = one
+        return out
 
 
 def draw_tasks(

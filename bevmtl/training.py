@@ -164,6 +164,8 @@ class BEVMTLModule(pl.LightningModule):
         self._step(batch, "test")
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
+        """Every task's batched ``decode``; per sample, ``Task.refine`` with the sample's
+        points (``point_cells``, ``point_z``) gives what evaluation and streaming output."""
         outputs = self.model(batch)
         return {name: task.decode(outputs[name]) for name, task in self.model.named_tasks()}
 

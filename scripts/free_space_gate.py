@@ -102,14 +102,16 @@ class Targets:
     """What one window's prediction is scored against: per point of frame t (``cells``: each
     point's flat cell, -1 outside the grid, where it is predicted static) or, with ``cells``
     None, per BEV cell of frame t's grid. ``truth`` and ``labelled``: ``(M,)`` bool, moving and
-    not ignored, ``M`` points or ``H * W`` cells. With a ``task``, points take its
-    ``point_outputs`` from their cells and ``heights`` (z [m], frame t): its ground rule too."""
+    not ignored, ``M`` points or ``H * W`` cells. With a ``task``, the cells are its ``refine``
+    by frame t's points (``point_cells``, ``heights``: z [m], frame t) and points take its
+    ``point_outputs``: its ground rule too."""
 
     truth: np.ndarray
     labelled: np.ndarray
     cells: np.ndarray | None
     heights: np.ndarray | None = None
     task: Any = None
+    point_cells: np.ndarray | None = None
 
     @classmethod
     def of(
@@ -136,16 +138,21 @@ class Targets:
         motion = enc.motion.reshape(-1).copy()
         if ignore_moving:
             motion[motion == MOVING] = IGNORE
-        return cls(motion == MOVING, motion != IGNORE, None)
+        return cls(motion == MOVING, motion != IGNORE, None, enc.heights, task, enc.cells)
 
     def predicted(self, moving: np.ndarray) -> np.ndarray:
         """``moving`` ``(H, W)`` bool cells as ``(M,)``: per point (static outside the grid;
-        through the task's ``point_outputs`` where there is one) or the cells themselves."""
-        flat = moving.reshape(-1)
+        through the task's ``point_outputs`` where there is one) or the cells themselves (the
+        task's ``refine`` where there is one)."""
+        heights = None if self.heights is None else torch.from_numpy(self.heights)
         if self.cells is None:
-            return flat
+            if self.task is not None and self.point_cells is not None:
+                cells = torch.from_numpy(self.point_cells)
+                refined = self.task.refine({"moving": torch.from_numpy(moving)}, cells, heights)
+                moving = refined["moving"].numpy()
+            return np.asarray(moving, dtype=bool).reshape(-1)
+        flat = moving.reshape(-1)
         if self.task is not None:
-            heights = None if self.heights is None else torch.from_numpy(self.heights)
             out = self.task.point_outputs(
                 {"moving": torch.from_numpy(moving)}, torch.from_numpy(self.cells), heights
             )

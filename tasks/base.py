@@ -27,6 +27,10 @@ data workers by a picklable ``SampleFields``).
 Deployment and pictures use one decoding path, the torch-only ``decode``:
 
 * ``decode(outputs) -> dict[str, (B, ...)]`` (batched; training metrics use it too);
+* ``refine(decoded, cells, heights)``: one sample's decoded cells revised by the points of
+  frame t (``cells``, ``heights`` as below; default: unchanged). Every path that has the
+  points (metrics, evaluation, streaming, pictures) calls it on ``one_sample(decode(...), b)``
+  before the calls below, so a cell map that a point rule trims is the map every output shows;
 * ``point_outputs(decoded, cells, heights)``: per-point values of one sample back-projected
   from its cells (``cells (N,)`` flat cell index, ``-1`` outside the grid; ``heights (N,)``
   each point's z [m] in frame t's LiDAR frame, NaN for a point the reader dropped, or None
@@ -403,6 +407,15 @@ class Task(nn.Module, abc.ABC):
         """Read statistics of the training data before fitting (default: nothing)."""
 
     # ------------------------------------------------------------------ deployment
+
+    def refine(
+        self, decoded: Mapping[str, Tensor], cells: Tensor, heights: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """One decoded sample revised by the points of frame t (``cells (N,)``, ``heights
+        (N,)`` z [m] in frame t's LiDAR frame, or None), with the same keys and shapes
+        (default: unchanged). The result is what ``point_outputs``, ``report_masks``, ``draw``
+        and the prediction files get."""
+        return dict(decoded)
 
     def point_outputs(
         self, decoded: Mapping[str, Tensor], cells: Tensor, heights: Tensor | None = None

@@ -52,10 +52,12 @@ __all__ = [
     "PointMovingIoU",
     "StageMetrics",
     "cell_frequencies",
+    "cells_of_points",
     "grow_from_seeds",
     "height_above_floor",
     "point_predictions",
     "points_from_cells",
+    "trim_to_points",
 ]
 
 #: Backbone feature maps that replace the head's current-frame encoder.
@@ -146,6 +148,42 @@ def points_from_cells(
         lift = height_above_floor(heights, cells, moving.shape, ground_window)
         pred = pred & (lift.to(pred.device) > ground_clearance)  # NaN compares False: static
     return pred
+
+
+def cells_of_points(moving: Tensor, cells: Tensor, shape: Sequence[int]) -> Tensor:
+    """``(H, W) bool``: the cells of ``shape`` that hold a point with ``moving (N,)`` true
+    (``cells (N,)`` flat cell index, -1 outside the grid: such points hold no cell)."""
+    if moving.shape != cells.shape:
+        raise ValueError(f"moving {tuple(moving.shape)} vs cells {tuple(cells.shape)}")
+    h, w = int(shape[0]), int(shape[1])
+    cells = cells.to(moving.device)
+    out = torch.zeros(h * w, dtype=torch.bool, device=moving.device)
+    out[cells[moving.bool() & (cells >= 0)]] = True
+    return out.view(h, w)
+
+
+def trim_to_points(
+    moving: Tensor,
+    cells: Tensor,
+    heights: Tensor | None = None,
+    ground_clearance: float = 0.0,
+    ground_window: int = 15,
+) -> tuple[Tensor, Tensor]:
+    """The ground rule on a cell prediction and its points: ``(cells (H, W) bool, points (N,)
+    bool)``.
+
+    ``points`` is ``points_from_cells`` (each point its cell's decision; with
+    ``ground_clearance`` > 0 a point of a moving cell is moving only above its local floor).
+    With the rule, the cells are those that hold such a moving point, so a cell whose every
+    point lies on the road (the ground around a walker, where a car stood a scan before) is
+    static, as its label is: a cell is labelled moving where it holds a moving point. The
+    points of a moving cell are the same either way. Without the rule (0), ``moving`` is
+    returned as it is.
+    """
+    points = points_from_cells(moving, cells, heights, ground_clearance, ground_window)
+    if ground_clearance <= 0.0:
+        return moving.bool(), points
+    return cells_of_points(points, cells, moving.shape), points
 
 
 def cell_frequencies(label_maps: Iterable[Any]) -> list[float]:
@@ -448,8 +486,11 @@ class MotionSegTask(Task):
             point metrics, prediction files), a point of a moving cell is moving only where it
             lies more than this above the lowest point of frame t in the ``ground_window`` x
             ``ground_window`` cells about its cell, so the road a walker stands on stays
-            static (``points_from_cells``). 0 (the default) gives every point its cell's
-            decision. A decode option; BEV cells and their metrics do not change.
+            static (``points_from_cells``); and wherever the points are at hand (metrics,
+            ``refine``) a cell is moving only where it holds such a point, so the ground
+            around a mover, and where it stood a scan before, is static in BEV too
+            (``trim_to_points``). 0 (the default) gives every point its cell's decision and
+            leaves the cells as decoded. A decode option.
         ground_window: odd side in cells (>= 1) of the neighbourhood that floor is taken over
             (15 cells: 1.5 m on a 0.1 m grid). A decode option.
 
@@ -587,18 +628,29 @@ class MotionSegTask(Task):
     def update(
         self, metrics: MetricCollection, outputs: Mapping[str, Tensor], targets: Mapping[str, Any]
     ) -> None:
-        """Accumulate BEV-cell metrics, and point metrics where the targets carry points."""
+        """Accumulate BEV-cell metrics, and point metrics where the targets carry points.
+        With the ground rule the BEV metrics score the cells ``refine`` gives (those that hold
+        a moving point) wherever a sample has its points."""
         moving = self.decode(outputs)["moving"]
         target = targets["motion"]
-        metrics["bev_iou"].update(moving, target)
-        metrics["bev_iou_skip_empty"].update(moving, target)
+        points = None
         if targets.get("point_cells") is not None and targets.get("point_motion") is not None:
             cells, labels = targets["point_cells"], targets["point_motion"]
-            points = point_predictions(  # once for both point metrics
+            points = point_predictions(  # once for both point metrics and the cells
                 moving, cells, labels, targets.get("point_z"), *self._ground_rule()
             )
+            if self.ground_clearance > 0.0:
+                moving = torch.stack(
+                    [
+                        m if p is None else cells_of_points(p, c, m.shape)
+                        for m, p, c in zip(moving, points, cells, strict=True)
+                    ]
+                )
+        metrics["bev_iou"].update(moving, target)
+        metrics["bev_iou_skip_empty"].update(moving, target)
+        if points is not None:
             for key in ("point_iou", "point_iou_in_grid"):
-                metrics[key].update(points, cells, labels)
+                metrics[key].update(points, targets["point_cells"], targets["point_motion"])
 
     @property
     def threshold(self) -> float:
@@ -709,6 +761,19 @@ class MotionSegTask(Task):
 
     # ------------------------------------------------------------------ deployment
 
+    def refine(
+        self, decoded: Mapping[str, Tensor], cells: Tensor, heights: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """With the ground rule (``ground_clearance`` > 0; it needs ``heights (N,)``, z [m] in
+        frame t's LiDAR frame), ``moving (H, W)`` keeps only the cells that hold a moving
+        point (``trim_to_points``); ``prob`` and, without the rule, everything stays."""
+        out = dict(decoded)
+        if self.ground_clearance > 0.0:
+            out["moving"] = trim_to_points(decoded["moving"], cells, heights, *self._ground_rule())[
+                0
+            ]
+        return out
+
     def point_outputs(
         self, decoded: Mapping[str, Tensor], cells: Tensor, heights: Tensor | None = None
     ) -> dict[str, Tensor]:
@@ -773,7 +838,8 @@ class MotionSegTask(Task):
                 "(hysteresis; none at or below threshold); points take their cell's, except "
                 "that with decode_options.ground_clearance c > 0 a point is moving only where "
                 "its z exceeds by more than c the lowest z of frame t's points in the "
-                "ground_window x ground_window cells about its cell; with "
+                "ground_window x ground_window cells about its cell, and a cell is then moving "
+                "only where it holds such a moving point; with "
                 "decode_options.static_without_past, a window whose past frames equal frame t "
                 "is static everywhere (in the graph)"
             ),

@@ -595,9 +595,9 @@ def test_evaluation_figures_are_the_task_metrics(
     """The table's motion figures are what the motion task's metrics give for the PyTorch
     model's decoded masks (the checkpoint's decode options: threshold and seeds) on every
     validation window (the evaluation goes through the Task contract; the points with its
-    ground rule, from their heights)."""
+    ground rule, from their heights, and the cells trimmed to those holding a moving point)."""
     from bevmtl.checkpoint import load_model
-    from bevmtl.tasks.motion import MovingIoU, PointMovingIoU
+    from bevmtl.tasks.motion import MovingIoU, PointMovingIoU, trim_to_points
 
     model, _ = load_model(exported.manifest["checkpoint"])
     task = model.tasks["motion"]
@@ -607,12 +607,12 @@ def test_evaluation_figures_are_the_task_metrics(
     for sample in _val_windows(tiny_datamodule(tiny_root)):
         with torch.no_grad():
             raw = model({"bev": sample["bev"][None]})["motion"]
-        moving = task.decode(raw)["moving"]
+        decoded = task.decode(raw)["moving"]
+        cells, z = sample["point_cells"], sample["point_z"]
+        moving = trim_to_points(decoded[0], cells, z, 0.05, 15)[0][None]
         iou.update(moving, sample["motion"][None])
         skip.update(moving, sample["motion"][None])
-        point.update(
-            moving, [sample["point_cells"]], [sample["point_motion"]], [sample["point_z"]], 0.05, 15
-        )
+        point.update(decoded, [cells], [sample["point_motion"]], [z], 0.05, 15)
     row = {r.name: r for r in exported.rows}["FP32 PyTorch (CPU)"]
     assert row.windows == 6 and row.metrics["windows"] == 6
     assert row.metrics["motion/bev_iou"] == pytest.approx(float(iou.compute()), abs=1e-6)

@@ -34,8 +34,9 @@ def export_dir(
 
 
 def _batch_predictions(datamodule: Any, ckpt: Path) -> list[dict[str, Any]]:
-    """Per validation window (sequence 01, in order): logits, BEV mask and per-point flags as
-    batch evaluation computes them (data pipeline + model + task decoding)."""
+    """Per validation window (sequence 01, in order): logits, the decoded BEV mask, the mask
+    and per-point flags as batch evaluation computes them (data pipeline + model + task
+    decoding, refined by the window's points)."""
     from bevmtl.checkpoint import load_model
 
     model, _ = load_model(ckpt)
@@ -47,12 +48,14 @@ def _batch_predictions(datamodule: Any, ckpt: Path) -> list[dict[str, Any]]:
         with torch.no_grad():
             raw = model({"bev": sample["bev"][None]})["motion"]
         moving = task.decode(raw)["moving"][0]
-        flags = task.point_outputs({"moving": moving}, sample["point_cells"], sample["point_z"])
-        flags = flags["moving"].numpy()
+        cells, z = sample["point_cells"], sample["point_z"]
+        refined = task.refine({"moving": moving}, cells, z)
+        flags = task.point_outputs(refined, cells, z)["moving"].numpy()
         out.append(
             {
                 "logits": raw["logits"][0].numpy(),
-                "mask": moving.numpy(),
+                "decoded": moving.numpy(),
+                "mask": refined["moving"].numpy(),
                 "flags": flags,
                 "cells": sample["point_cells"].numpy(),
             }
@@ -102,7 +105,7 @@ def test_the_ground_rule_streams_as_the_batch_pipeline_back_projects(
     for i, ref in enumerate(batch):
         sample = dataset[i]
         np.testing.assert_array_equal(sample["point_z"].numpy(), seq.scan(i)[:, 2])
-        mask, cells = torch.from_numpy(ref["mask"]), sample["point_cells"]
+        mask, cells = torch.from_numpy(ref["decoded"]), sample["point_cells"]
         want = points_from_cells(mask, cells, sample["point_z"], 0.1, 3).numpy()
         got = seg.step(seq.scan(i), seq.poses[i]).points["motion"]["moving"]
         np.testing.assert_array_equal(got, want)

@@ -74,8 +74,9 @@ def test_each_swept_value_scores_as_its_own_evaluation(
 def test_the_ground_rule_moves_the_point_figures_alone(
     compose_cfg: Any, tiny_root: Path, tiny_ckpt: Path, tiny_overrides: list[str], tmp_path: Path
 ) -> None:
-    """``ground_clearance`` swept scores as its own evaluation at each value; the BEV figures
-    stay, the point figures move."""
+    """``ground_clearance`` swept scores as its own evaluation at each value; the rule moves
+    the point figures and, as it trims the cells to those holding a moving point, the BEV
+    figures too."""
     args = (compose_cfg, tiny_root, tiny_ckpt, tiny_overrides)
     _, out = _eval(*args, tmp_path / "sweep", "+sweep.motion.ground_clearance=[0.0,0.1]")
     rows = json.loads((out / "sweep.json").read_text())
@@ -88,9 +89,8 @@ def test_the_ground_rule_moves_the_point_figures_alone(
         for name, value in figures.items():
             assert row["metrics"][name] == pytest.approx(value, abs=1e-6), (row["value"], name)
     cellwise, ground = alone
-    for name in ("bev_iou", "bev_iou_skip_empty"):
-        assert ground[name] == pytest.approx(cellwise[name], abs=1e-9)
-    assert ground["point_iou_in_grid"] != pytest.approx(cellwise["point_iou_in_grid"], abs=1e-6)
+    for name in ("bev_iou", "point_iou_in_grid"):
+        assert ground[name] != pytest.approx(cellwise[name], abs=1e-6), name
 
 
 def test_an_option_that_acts_in_forward_runs_the_network_again(
@@ -100,12 +100,15 @@ def test_an_option_that_acts_in_forward_runs_the_network_again(
     (``Task.forward_decode_options``): re-decoding the first pass's outputs would score ``false``
     as ``true``."""
     args = (compose_cfg, tiny_root, tiny_ckpt, tiny_overrides)
+    # cells as decoded: the tiny model's own answer in that window is moving only on ground
+    # cells, which the ground rule would trim to static as well
+    cells = "+decode.motion.ground_clearance=0"
     metrics, out = _eval(
-        *args, tmp_path / "sweep", "+sweep.motion.static_without_past=[true,false]"
+        *args, tmp_path / "sweep", "+sweep.motion.static_without_past=[true,false]", cells
     )
     on, off = json.loads((out / "sweep.json").read_text())
     assert (on["value"], off["value"]) == (True, False)
-    alone, _ = _eval(*args, tmp_path / "off", "+decode.motion.static_without_past=false")
+    alone, _ = _eval(*args, tmp_path / "off", "+decode.motion.static_without_past=false", cells)
     for name, value in _figures(metrics).items():
         assert on["metrics"][name] == pytest.approx(value, abs=1e-6), name
     for name, value in _figures(alone).items():

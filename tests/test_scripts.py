@@ -67,7 +67,8 @@ def test_tally_pools_as_the_composite_score(free_space_gate: ModuleType) -> None
 
 def test_targets_back_project_through_the_task(free_space_gate: ModuleType) -> None:
     """With a task, points take its ``point_outputs``: its ground rule keeps the road under a
-    moving cell static (0.10 m above the lowest point within 3 x 3 cells, clearance 0.15)."""
+    moving cell static (0.10 m above the lowest point within 3 x 3 cells, clearance 0.15), and
+    cells take its ``refine``."""
     import torch
 
     from bevmtl.tasks import MotionSegTask
@@ -82,6 +83,14 @@ def test_targets_back_project_through_the_task(free_space_gate: ModuleType) -> N
     assert target.predicted(moving).tolist() == [False, True, False, False]
     cellwise = free_space_gate.Targets(truth, np.ones(4, dtype=bool), cells, heights)
     assert cellwise.predicted(moving).tolist() == [True, True, False, False]
+    # scored per cell, the task's refine: the road's cell 0 holds no point above its floor
+    moving[0, 0] = True
+    bev = free_space_gate.Targets(
+        np.zeros(9, dtype=bool), np.ones(9, dtype=bool), None, heights, task, cells
+    )
+    assert bev.predicted(moving).nonzero()[0].tolist() == [4]
+    alone = free_space_gate.Targets(np.zeros(9, dtype=bool), np.ones(9, dtype=bool), None)
+    assert alone.predicted(moving).nonzero()[0].tolist() == [0, 4]
 
 
 def test_targets_of_points_and_of_cells(free_space_gate: ModuleType) -> None:

@@ -23,9 +23,11 @@ from bevmtl.tasks.motion import (
     MovingIoU,
     PointMovingIoU,
     cell_frequencies,
+    cells_of_points,
     grow_from_seeds,
     height_above_floor,
     points_from_cells,
+    trim_to_points,
 )
 
 IGN = 255
@@ -259,6 +261,91 @@ def test_point_iou_and_point_outputs_apply_the_task_ground_rule():
     metric = PointMovingIoU()  # the metric alone, without heights: every point its cell's
     metric.update(logits, [GROUND_CELLS], [labels])
     assert metric.confmat.tolist() == [[3, 1], [0, 2]]
+
+
+def test_cells_of_points_by_hand():
+    flags = torch.tensor([True, False, False, True, False, True, True])
+    # cell 4 holds a moving point (the foot), cell 0 one too; the outside point holds no cell
+    got = cells_of_points(flags, GROUND_CELLS, (3, 3))
+    assert got.shape == (3, 3) and got.dtype == torch.bool
+    assert got.flatten().nonzero().flatten().tolist() == [0, 4]
+    assert not cells_of_points(
+        torch.zeros(0, dtype=torch.bool), torch.zeros(0).long(), (2, 2)
+    ).any()
+    with pytest.raises(ValueError, match="moving"):
+        cells_of_points(flags[:3], GROUND_CELLS, (3, 3))
+
+
+def test_trim_to_points_keeps_the_cells_that_hold_a_moving_point():
+    """The walker's cell 4 stays moving; cells 0 and 8 hold road alone (0 m above their floor)
+    and cell 2 no point at all: with the rule the three are static; the points are
+    ``points_from_cells`` of the untrimmed cells either way."""
+    moving = torch.zeros(3, 3, dtype=torch.bool)
+    moving.view(-1)[[0, 2, 4, 8]] = True
+    cells, points = trim_to_points(moving, GROUND_CELLS, GROUND_Z, 0.15, 3)
+    assert cells.flatten().nonzero().flatten().tolist() == [4]
+    assert points.tolist() == [False, True, True, False, False, False, False]
+    assert torch.equal(points, points_from_cells(moving, GROUND_CELLS, GROUND_Z, 0.15, 3))
+    # the rule off: the cells as decoded (cell 2 too), every point its cell's decision
+    cells, points = trim_to_points(moving, GROUND_CELLS, GROUND_Z, 0.0, 3)
+    assert torch.equal(cells, moving)
+    assert points.tolist() == [True, True, True, True, True, False, True]
+    with pytest.raises(ValueError, match="needs the points' heights"):
+        trim_to_points(moving, GROUND_CELLS, None, 0.15, 3)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_trimmed_cells_back_project_to_the_same_points(seed: int):
+    """On random maps and points (some outside, some without a height): the trimmed cells are
+    a subset of the decoded ones, exactly the cells of the moving points, and back-project to
+    the same points as the decoded cells."""
+    g = torch.Generator().manual_seed(seed)
+    h, w, n = 12, 9, 400
+    moving = torch.rand(h, w, generator=g) < 0.4
+    cells = torch.randint(-1, h * w, (n,), generator=g)
+    z = torch.rand(n, generator=g) * 2.0 - 1.8
+    z[::29] = math.nan
+    clearance, window = (0.05, 0.3, 1.0)[seed % 3], (1, 3, 7)[seed % 3]
+    trimmed, points = trim_to_points(moving, cells, z, clearance, window)
+    assert not (trimmed & ~moving).any()
+    assert torch.equal(trimmed, cells_of_points(points, cells, (h, w)))
+    again = points_from_cells(trimmed, cells, z, clearance, window)
+    assert torch.equal(again, points)
+    assert torch.equal(points, points_from_cells(moving, cells, z, clearance, window))
+
+
+def test_refine_and_the_bev_metrics_score_the_trimmed_cells():
+    """Cells 0, 4 and 8 decoded moving; only the walker's cell 4 is labelled so. With the rule
+    ``refine`` keeps cell 4 alone and the BEV metric counts no false positive; the points
+    are the same through the refined map."""
+    logits = as_logits(torch.tensor([[[1, 0, 0], [0, 1, 0], [0, 0, 1]]]).bool())
+    labels = torch.tensor([[[0, 0, 0], [0, 1, 0], [0, 0, 0]]])
+    targets = {
+        "motion": labels,
+        "point_cells": [GROUND_CELLS],
+        "point_motion": [torch.tensor([0, 1, 1, 0, 0, 0, IGN], dtype=torch.uint8)],
+        "point_z": [GROUND_Z],
+    }
+    task = MotionSegTask(StandInHead())  # the rule off: the cells as decoded
+    task.update_metrics("val", {"logits": logits}, targets)
+    assert task.metrics["val"]["bev_iou"].confmat.tolist() == [[6, 2], [0, 1]]
+    decoded = {k: v[0] for k, v in task.decode({"logits": logits}).items()}
+    assert torch.equal(task.refine(decoded, GROUND_CELLS, GROUND_Z)["moving"], decoded["moving"])
+    task.set_decode_options({"ground_clearance": 0.15, "ground_window": 3})
+    task.metrics["val"].reset()
+    task.update_metrics("val", {"logits": logits}, targets)
+    assert task.metrics["val"]["bev_iou"].confmat.tolist() == [[8, 0], [0, 1]]
+    assert task.metrics["val"]["bev_iou"].compute().item() == 1.0
+    assert task.metrics["val"]["point_iou"].confmat.tolist() == [[4, 0], [0, 2]]
+    refined = task.refine(decoded, GROUND_CELLS, GROUND_Z)
+    assert refined["moving"].flatten().nonzero().flatten().tolist() == [4]
+    assert torch.equal(refined["prob"], decoded["prob"])  # probabilities stay
+    assert torch.equal(
+        task.point_outputs(refined, GROUND_CELLS, GROUND_Z)["moving"],
+        task.point_outputs(decoded, GROUND_CELLS, GROUND_Z)["moving"],
+    )
+    with pytest.raises(ValueError, match="needs the points' heights"):
+        task.refine(decoded, GROUND_CELLS)
 
 
 def test_point_iou_counts_outside_points_static():

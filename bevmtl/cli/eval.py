@@ -134,10 +134,11 @@ def evaluate(cfg: DictConfig, keep: dict[str, Any] | None = None) -> dict[str, f
 def _write_predictions(
     module: Any, datamodule: Any, root: Path | None, sweep: SweepPlan | None = None
 ) -> tuple[int, dict[str, FrameStatsAccumulator]]:
-    """Run the model over the test split; every task decodes each window (``Task.decode``),
-    adds it to the per-frame report where it gives one (``Task.report_masks``) and, when
-    ``root`` is given, writes its prediction files (``Task.point_outputs`` on the points of the
-    ``.bin``, their cells and heights, then ``Task.write_predictions``).
+    """Run the model over the test split; every task decodes each window (``Task.decode``,
+    then ``Task.refine`` with the window's points), adds it to the per-frame report where it
+    gives one (``Task.report_masks``) and, when ``root`` is given, writes its prediction files
+    (``Task.point_outputs`` on the points of the ``.bin``, their cells and heights, then
+    ``Task.write_predictions``).
 
     Per-point outputs cover every point of the file (``raw_point_cells``): points the reader
     dropped as non-finite get the cell index -1, like points outside the grid.
@@ -158,8 +159,10 @@ def _write_predictions(
             outputs = module.model(batch)
             for name, task in tasks:
                 decoded = task.decode(outputs[name])
+                z = batch.get("point_z")
                 for b, meta in enumerate(batch["meta"]):
-                    one = one_sample(decoded, b)
+                    own_z = None if z is None else z[b]
+                    one = task.refine(one_sample(decoded, b), batch["point_cells"][b], own_z)
                     masks = task.report_masks(one, batch, b)
                     if masks is not None:
                         acc = reports.setdefault(name, FrameStatsAccumulator())
@@ -167,8 +170,7 @@ def _write_predictions(
                     if root is None:
                         continue
                     cells = raw_point_cells(batch["point_cells"][b], meta)
-                    z = batch.get("point_z")
-                    heights = None if z is None else raw_point_values(z[b], meta, math.nan)
+                    heights = None if own_z is None else raw_point_values(own_z, meta, math.nan)
                     points = task.point_outputs(one, cells, heights)
                     n += len(task.write_predictions(one, points, meta, root))
             if sweep is not None:

@@ -53,7 +53,15 @@ def _pictures(model: Any, dataset: Any, out: Path, count: int) -> list[Path]:
         batch = collate_windows([sample])
         with torch.inference_mode():
             outputs = model(batch)
-        return batch, {name: one_sample(task.decode(outputs[name]), 0) for name, task in tasks}
+        z = batch.get("point_z")
+        return batch, {
+            name: task.refine(
+                one_sample(task.decode(outputs[name]), 0),
+                batch["point_cells"][0],
+                None if z is None else z[0],
+            )
+            for name, task in tasks
+        }
 
     def positives(i: int) -> int:
         batch, dec = decoded(dataset[i])
