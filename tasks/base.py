@@ -412,9 +412,9 @@ class Task(nn.Module, abc.ABC):
         self, decoded: Mapping[str, Tensor], cells: Tensor, heights: Tensor | None = None
     ) -> dict[str, Tensor]:
         """One decoded sample revised by the points of frame t (``cells (N,)``, ``heights
-        (N,)`` z [m] in frame t's LiDAR frame, or None), with the same keys and shapes
-        (default: unchanged). The result is what ``point_outputs``, ``report_masks``, ``draw``
-        and the prediction files get."""
+        (N,)`` z [m] in frame t's LiDAR frame, or None): its keys with the same shapes, plus
+        any per-cell map the task derived from the points (default: unchanged). The result
+        is what ``point_outputs``, ``report_masks``, ``draw`` and the prediction files get."""
         return dict(decoded)
 
     def point_outputs(

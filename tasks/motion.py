@@ -55,6 +55,7 @@ __all__ = [
     "cells_of_points",
     "grow_from_seeds",
     "height_above_floor",
+    "local_floor",
     "point_predictions",
     "points_from_cells",
     "trim_to_points",
@@ -83,16 +84,15 @@ def _sliding_min(x: Tensor, window: int, dim: int) -> Tensor:
     return torch.minimum(m.narrow(dim, 0, length), m.narrow(dim, window - span, length))
 
 
-def height_above_floor(heights: Tensor, cells: Tensor, shape: Sequence[int], window: int) -> Tensor:
-    """``(N,) float32``: how far [m] each point lies above the lowest point of frame t in the
-    ``window x window`` cells centred on its cell (its local floor; 0 for the lowest one), NaN
-    for points outside the grid or without a finite height.
+def local_floor(heights: Tensor, cells: Tensor, shape: Sequence[int], window: int) -> Tensor:
+    """``(H, W) float32``: the lowest z [m] of frame t's points in the ``window x window`` cells
+    centred on each cell (+inf where those cells hold no point with a finite height).
 
     Args:
         heights: ``(N,)`` z [m] of each point in frame t's LiDAR frame.
         cells: ``(N,) int64`` flat cell index ``row * W + col`` of each point, -1 outside.
         shape: the grid's ``(H, W)``.
-        window: odd side of the neighbourhood, in cells (1: the point's own cell).
+        window: odd side of the neighbourhood, in cells (1: each cell alone).
     """
     if heights.shape != cells.shape:
         raise ValueError(f"heights {tuple(heights.shape)} vs cells {tuple(cells.shape)}")
@@ -106,8 +106,34 @@ def height_above_floor(heights: Tensor, cells: Tensor, shape: Sequence[int], win
     floor = torch.full((h * w,), math.inf, dtype=torch.float32, device=cells.device)
     floor = floor.scatter_reduce(0, idx, torch.where(inside, z, math.inf), reduce="amin")
     if window > 1:  # a square's minimum: the minimum over rows of the minimum over columns
-        floor = _sliding_min(_sliding_min(floor.view(h, w), window, 0), window, 1).reshape(h * w)
-    return torch.where(inside, z - floor[idx], math.nan)
+        floor = _sliding_min(_sliding_min(floor.view(h, w), window, 0), window, 1)
+    return floor.view(h, w)
+
+
+def height_above_floor(
+    heights: Tensor,
+    cells: Tensor,
+    shape: Sequence[int],
+    window: int,
+    floor: Tensor | None = None,
+) -> Tensor:
+    """``(N,) float32``: how far [m] each point lies above the lowest point of frame t in the
+    ``window x window`` cells centred on its cell (its local floor; 0 for the lowest one), NaN
+    for points outside the grid or without a finite height.
+
+    Args:
+        heights, cells, shape, window: as ``local_floor``.
+        floor: ``local_floor`` of these same points and window, where the caller has it
+            already (computed here otherwise).
+    """
+    if floor is None:
+        floor = local_floor(heights, cells, shape, window)
+    elif heights.shape != cells.shape:
+        raise ValueError(f"heights {tuple(heights.shape)} vs cells {tuple(cells.shape)}")
+    z = heights.to(device=cells.device, dtype=torch.float32)
+    inside = (cells >= 0) & torch.isfinite(z)
+    idx = torch.where(inside, cells, 0)
+    return torch.where(inside, z - floor.to(cells.device).reshape(-1)[idx], math.nan)
 
 
 def points_from_cells(
@@ -116,6 +142,7 @@ def points_from_cells(
     heights: Tensor | None = None,
     ground_clearance: float = 0.0,
     ground_window: int = 15,
+    floor: Tensor | None = None,
 ) -> Tensor:
     """Per-point prediction ``(N,) bool`` from a cell prediction ``moving (H, W) bool``.
 
@@ -133,6 +160,7 @@ def points_from_cells(
             ``ground_clearance`` > 0.
         ground_clearance: metres; 0 turns the rule off.
         ground_window: odd side in cells of the neighbourhood the floor is taken over.
+        floor: ``local_floor`` of these points and window, where the caller has it already.
 
     Returns:
         ``(N,) bool``: the prediction of each point; points outside the grid are static.
@@ -141,13 +169,19 @@ def points_from_cells(
         raise ValueError(f"expected moving (H, W), got {tuple(moving.shape)}")
     pred = cell_values(moving.bool(), cells, False)
     if ground_clearance > 0.0:
-        if heights is None:
-            raise ValueError(
-                "MotionSegTask.ground_clearance > 0 needs the points' heights (batch 'point_z')"
-            )
-        lift = height_above_floor(heights, cells, moving.shape, ground_window)
+        heights = _need_heights(heights)
+        lift = height_above_floor(heights, cells, moving.shape, ground_window, floor)
         pred = pred & (lift.to(pred.device) > ground_clearance)  # NaN compares False: static
     return pred
+
+
+def _need_heights(heights: Tensor | None) -> Tensor:
+    """``heights`` itself; ``ValueError`` where the ground rule has none to read."""
+    if heights is None:
+        raise ValueError(
+            "MotionSegTask.ground_clearance > 0 needs the points' heights (batch 'point_z')"
+        )
+    return heights
 
 
 def cells_of_points(moving: Tensor, cells: Tensor, shape: Sequence[int]) -> Tensor:
@@ -168,6 +202,7 @@ def trim_to_points(
     heights: Tensor | None = None,
     ground_clearance: float = 0.0,
     ground_window: int = 15,
+    floor: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The ground rule on a cell prediction and its points: ``(cells (H, W) bool, points (N,)
     bool)``.
@@ -178,9 +213,9 @@ def trim_to_points(
     point lies on the road (the ground around a walker, where a car stood a scan before) is
     static, as its label is: a cell is labelled moving where it holds a moving point. The
     points of a moving cell are the same either way. Without the rule (0), ``moving`` is
-    returned as it is.
+    returned as it is. ``floor``: as ``points_from_cells``.
     """
-    points = points_from_cells(moving, cells, heights, ground_clearance, ground_window)
+    points = points_from_cells(moving, cells, heights, ground_clearance, ground_window, floor)
     if ground_clearance <= 0.0:
         return moving.bool(), points
     return cells_of_points(points, cells, moving.shape), points
@@ -766,12 +801,16 @@ class MotionSegTask(Task):
     ) -> dict[str, Tensor]:
         """With the ground rule (``ground_clearance`` > 0; it needs ``heights (N,)``, z [m] in
         frame t's LiDAR frame), ``moving (H, W)`` keeps only the cells that hold a moving
-        point (``trim_to_points``); ``prob`` and, without the rule, everything stays."""
+        point (``trim_to_points``), and ``floor (H, W) float32`` is added: each cell's local
+        floor, z [m] of the lowest point within ``ground_window`` cells (+inf where none;
+        ``local_floor``), which ``point_outputs`` then reads instead of computing it again.
+        ``prob`` and, without the rule, everything stays."""
         out = dict(decoded)
         if self.ground_clearance > 0.0:
-            out["moving"] = trim_to_points(decoded["moving"], cells, heights, *self._ground_rule())[
-                0
-            ]
+            moving = decoded["moving"]
+            floor = local_floor(_need_heights(heights), cells, moving.shape, self.ground_window)
+            out["moving"] = trim_to_points(moving, cells, heights, *self._ground_rule(), floor)[0]
+            out["floor"] = floor
         return out
 
     def point_outputs(
@@ -779,10 +818,11 @@ class MotionSegTask(Task):
     ) -> dict[str, Tensor]:
         """``{"moving": (N,) bool}``: each point's cell decision (static outside the grid),
         with the ground rule where ``ground_clearance`` > 0 (``points_from_cells``; it needs
-        ``heights (N,)``, z [m] in frame t's LiDAR frame)."""
-        return {
-            "moving": points_from_cells(decoded["moving"], cells, heights, *self._ground_rule())
-        }
+        ``heights (N,)``, z [m] in frame t's LiDAR frame, and reads the ``floor`` that
+        ``refine`` of these points added, where ``decoded`` has it)."""
+        rule = self._ground_rule()
+        floor = decoded.get("floor")  # refine's, of these points
+        return {"moving": points_from_cells(decoded["moving"], cells, heights, *rule, floor)}
 
     def write_predictions(
         self,

@@ -340,6 +340,14 @@ def test_refine_and_the_bev_metrics_score_the_trimmed_cells():
     refined = task.refine(decoded, GROUND_CELLS, GROUND_Z)
     assert refined["moving"].flatten().nonzero().flatten().tolist() == [4]
     assert torch.equal(refined["prob"], decoded["prob"])  # probabilities stay
+    # each cell's floor over its 3 x 3 cells: the road of cell 0 reaches cells 0, 1, 3, 4; cell
+    # 8's road cells 4, 5, 7, 8; the foot (-1.70) the rest around cell 4
+    want = [[-1.80, -1.80, -1.70], [-1.80, -1.80, -1.75], [-1.70, -1.75, -1.75]]
+    np.testing.assert_allclose(refined["floor"].numpy(), want, atol=1e-6)
+    # point_outputs reads refine's floor: one 9 m down lifts the foot above the clearance
+    stale = dict(refined, floor=torch.full((3, 3), -9.0))
+    got = task.point_outputs(stale, GROUND_CELLS, GROUND_Z)["moving"]
+    assert got.tolist() == [True, True, True, False, False, False, False]
     assert torch.equal(
         task.point_outputs(refined, GROUND_CELLS, GROUND_Z)["moving"],
         task.point_outputs(decoded, GROUND_CELLS, GROUND_Z)["moving"],
