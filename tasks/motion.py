@@ -58,7 +58,6 @@ __all__ = [
     "local_floor",
     "point_predictions",
     "points_from_cells",
-    "trim_to_points",
 ]
 
 #: Backbone feature maps that replace the head's current-frame encoder.
@@ -186,7 +185,13 @@ def _need_heights(heights: Tensor | None) -> Tensor:
 
 def cells_of_points(moving: Tensor, cells: Tensor, shape: Sequence[int]) -> Tensor:
     """``(H, W) bool``: the cells of ``shape`` that hold a point with ``moving (N,)`` true
-    (``cells (N,)`` flat cell index, -1 outside the grid: such points hold no cell)."""
+    (``cells (N,)`` flat cell index, -1 outside the grid: such points hold no cell).
+
+    With the ground rule the motion task's cells are those of its moving points
+    (``points_from_cells``), so a cell whose every point lies on the road (the ground around
+    a walker, where a car stood a scan before) is static, as its label is: a cell is labelled
+    moving where it holds a moving point. The points of a moving cell are the same either way.
+    """
     if moving.shape != cells.shape:
         raise ValueError(f"moving {tuple(moving.shape)} vs cells {tuple(cells.shape)}")
     h, w = int(shape[0]), int(shape[1])
@@ -194,31 +199,6 @@ def cells_of_points(moving: Tensor, cells: Tensor, shape: Sequence[int]) -> Tens
     out = torch.zeros(h * w, dtype=torch.bool, device=moving.device)
     out[cells[moving.bool() & (cells >= 0)]] = True
     return out.view(h, w)
-
-
-def trim_to_points(
-    moving: Tensor,
-    cells: Tensor,
-    heights: Tensor | None = None,
-    ground_clearance: float = 0.0,
-    ground_window: int = 15,
-    floor: Tensor | None = None,
-) -> tuple[Tensor, Tensor]:
-    """The ground rule on a cell prediction and its points: ``(cells (H, W) bool, points (N,)
-    bool)``.
-
-    ``points`` is ``points_from_cells`` (each point its cell's decision; with
-    ``ground_clearance`` > 0 a point of a moving cell is moving only above its local floor).
-    With the rule, the cells are those that hold such a moving point, so a cell whose every
-    point lies on the road (the ground around a walker, where a car stood a scan before) is
-    static, as its label is: a cell is labelled moving where it holds a moving point. The
-    points of a moving cell are the same either way. Without the rule (0), ``moving`` is
-    returned as it is. ``floor``: as ``points_from_cells``.
-    """
-    points = points_from_cells(moving, cells, heights, ground_clearance, ground_window, floor)
-    if ground_clearance <= 0.0:
-        return moving.bool(), points
-    return cells_of_points(points, cells, moving.shape), points
 
 
 def cell_frequencies(label_maps: Iterable[Any]) -> list[float]:
@@ -524,7 +504,7 @@ class MotionSegTask(Task):
             static (``points_from_cells``); and wherever the points are at hand (metrics,
             ``refine``) a cell is moving only where it holds such a point, so the ground
             around a mover, and where it stood a scan before, is static in BEV too
-            (``trim_to_points``). 0 (the default) gives every point its cell's decision and
+            (``cells_of_points``). 0 (the default) gives every point its cell's decision and
             leaves the cells as decoded. A decode option.
         ground_window: odd side in cells (>= 1) of the neighbourhood that floor is taken over
             (15 cells: 1.5 m on a 0.1 m grid). A decode option.
@@ -801,7 +781,7 @@ class MotionSegTask(Task):
     ) -> dict[str, Tensor]:
         """With the ground rule (``ground_clearance`` > 0; it needs ``heights (N,)``, z [m] in
         frame t's LiDAR frame), ``moving (H, W)`` keeps only the cells that hold a moving
-        point (``trim_to_points``), and ``floor (H, W) float32`` is added: each cell's local
+        point (``cells_of_points``), and ``floor (H, W) float32`` is added: each cell's local
         floor, z [m] of the lowest point within ``ground_window`` cells (+inf where none;
         ``local_floor``), which ``point_outputs`` then reads instead of computing it again.
         ``prob`` and, without the rule, everything stays."""
@@ -809,7 +789,8 @@ class MotionSegTask(Task):
         if self.ground_clearance > 0.0:
             moving = decoded["moving"]
             floor = local_floor(_need_heights(heights), cells, moving.shape, self.ground_window)
-            out["moving"] = trim_to_points(moving, cells, heights, *self._ground_rule(), floor)[0]
+            points = points_from_cells(moving, cells, heights, *self._ground_rule(), floor)
+            out["moving"] = cells_of_points(points, cells, moving.shape)
             out["floor"] = floor
         return out
 

@@ -597,7 +597,7 @@ def test_evaluation_figures_are_the_task_metrics(
     validation window (the evaluation goes through the Task contract; the points with its
     ground rule, from their heights, and the cells trimmed to those holding a moving point)."""
     from bevmtl.checkpoint import load_model
-    from bevmtl.tasks.motion import MovingIoU, PointMovingIoU, trim_to_points
+    from bevmtl.tasks.motion import MovingIoU, PointMovingIoU, cells_of_points, points_from_cells
 
     model, _ = load_model(exported.manifest["checkpoint"])
     task = model.tasks["motion"]
@@ -609,7 +609,8 @@ def test_evaluation_figures_are_the_task_metrics(
             raw = model({"bev": sample["bev"][None]})["motion"]
         decoded = task.decode(raw)["moving"]
         cells, z = sample["point_cells"], sample["point_z"]
-        moving = trim_to_points(decoded[0], cells, z, 0.05, 15)[0][None]
+        points = points_from_cells(decoded[0], cells, z, 0.05, 15)
+        moving = cells_of_points(points, cells, decoded.shape[1:])[None]
         iou.update(moving, sample["motion"][None])
         skip.update(moving, sample["motion"][None])
         point.update(decoded, [cells], [sample["point_motion"]], [z], 0.05, 15)

@@ -27,7 +27,6 @@ from bevmtl.tasks.motion import (
     grow_from_seeds,
     height_above_floor,
     points_from_cells,
-    trim_to_points,
 )
 
 IGN = 255
@@ -276,29 +275,23 @@ def test_cells_of_points_by_hand():
         cells_of_points(flags[:3], GROUND_CELLS, (3, 3))
 
 
-def test_trim_to_points_keeps_the_cells_that_hold_a_moving_point():
-    """The walker's cell 4 stays moving; cells 0 and 8 hold road alone (0 m above their floor)
-    and cell 2 no point at all: with the rule the three are static; the points are
-    ``points_from_cells`` of the untrimmed cells either way."""
+def test_the_cells_of_the_rule_s_points_keep_the_walker_s_cell():
+    """Cells 0, 2, 4 and 8 decoded moving: the walker's cell 4 holds points above the clearance;
+    cells 0 and 8 hold road alone (0 m above their floor), cell 2 no point at all."""
     moving = torch.zeros(3, 3, dtype=torch.bool)
     moving.view(-1)[[0, 2, 4, 8]] = True
-    cells, points = trim_to_points(moving, GROUND_CELLS, GROUND_Z, 0.15, 3)
-    assert cells.flatten().nonzero().flatten().tolist() == [4]
+    points = points_from_cells(moving, GROUND_CELLS, GROUND_Z, 0.15, 3)
     assert points.tolist() == [False, True, True, False, False, False, False]
-    assert torch.equal(points, points_from_cells(moving, GROUND_CELLS, GROUND_Z, 0.15, 3))
-    # the rule off: the cells as decoded (cell 2 too), every point its cell's decision
-    cells, points = trim_to_points(moving, GROUND_CELLS, GROUND_Z, 0.0, 3)
-    assert torch.equal(cells, moving)
-    assert points.tolist() == [True, True, True, True, True, False, True]
-    with pytest.raises(ValueError, match="needs the points' heights"):
-        trim_to_points(moving, GROUND_CELLS, None, 0.15, 3)
+    cells = cells_of_points(points, GROUND_CELLS, (3, 3))
+    assert cells.flatten().nonzero().flatten().tolist() == [4]
+    assert torch.equal(points_from_cells(cells, GROUND_CELLS, GROUND_Z, 0.15, 3), points)
 
 
 @pytest.mark.parametrize("seed", range(6))
 def test_trimmed_cells_back_project_to_the_same_points(seed: int):
-    """On random maps and points (some outside, some without a height): the trimmed cells are
-    a subset of the decoded ones, exactly the cells of the moving points, and back-project to
-    the same points as the decoded cells."""
+    """On random maps and points (some outside, some without a height): the cells of the moving
+    points are a subset of the decoded ones and back-project to the same points; the task's
+    ``refine`` gives those cells, and ``point_outputs`` of its result (its floor) those points."""
     g = torch.Generator().manual_seed(seed)
     h, w, n = 12, 9, 400
     moving = torch.rand(h, w, generator=g) < 0.4
@@ -306,12 +299,15 @@ def test_trimmed_cells_back_project_to_the_same_points(seed: int):
     z = torch.rand(n, generator=g) * 2.0 - 1.8
     z[::29] = math.nan
     clearance, window = (0.05, 0.3, 1.0)[seed % 3], (1, 3, 7)[seed % 3]
-    trimmed, points = trim_to_points(moving, cells, z, clearance, window)
+    points = points_from_cells(moving, cells, z, clearance, window)
+    trimmed = cells_of_points(points, cells, (h, w))
     assert not (trimmed & ~moving).any()
-    assert torch.equal(trimmed, cells_of_points(points, cells, (h, w)))
     again = points_from_cells(trimmed, cells, z, clearance, window)
     assert torch.equal(again, points)
-    assert torch.equal(points, points_from_cells(moving, cells, z, clearance, window))
+    task = MotionSegTask(StandInHead(), ground_clearance=clearance, ground_window=window)
+    refined = task.refine({"moving": moving}, cells, z)
+    assert torch.equal(refined["moving"], trimmed)
+    assert torch.equal(task.point_outputs(refined, cells, z)["moving"], points)
 
 
 def test_refine_and_the_bev_metrics_score_the_trimmed_cells():
