@@ -83,6 +83,30 @@ def _sliding_min(x: Tensor, window: int, dim: int) -> Tensor:
     return torch.minimum(m.narrow(dim, 0, length), m.narrow(dim, window - span, length))
 
 
+def _inside(heights: Tensor, cells: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``(z, inside, idx)``, each ``(N,)``: the heights as float32 on the cells' device, which
+    points lie in the grid with a finite height, and their cells with 0 for the others (dense,
+    no compaction, so every pass runs over all N points alike)."""
+    if heights.shape != cells.shape:
+        raise ValueError(f"heights {tuple(heights.shape)} vs cells {tuple(cells.shape)}")
+    z = heights.to(device=cells.device, dtype=torch.float32)
+    inside = (cells >= 0) & torch.isfinite(z)
+    return z, inside, torch.where(inside, cells, 0)
+
+
+def _floor(z: Tensor, inside: Tensor, idx: Tensor, shape: Sequence[int], window: int) -> Tensor:
+    """``local_floor`` from ``_inside``'s three."""
+    if window < 1 or window % 2 == 0:
+        raise ValueError(f"the floor's window must be an odd count of cells >= 1, got {window}")
+    h, w = int(shape[0]), int(shape[1])
+    # points outside scatter +inf into cell 0, which lowers nothing
+    floor = torch.full((h * w,), math.inf, dtype=torch.float32, device=idx.device)
+    floor = floor.scatter_reduce(0, idx, torch.where(inside, z, math.inf), reduce="amin")
+    if window > 1:  # a square's minimum: the minimum over rows of the minimum over columns
+        floor = _sliding_min(_sliding_min(floor.view(h, w), window, 0), window, 1)
+    return floor.view(h, w)
+
+
 def local_floor(heights: Tensor, cells: Tensor, shape: Sequence[int], window: int) -> Tensor:
     """``(H, W) float32``: the lowest z [m] of frame t's points in the ``window x window`` cells
     centred on each cell (+inf where those cells hold no point with a finite height).
@@ -93,20 +117,7 @@ def local_floor(heights: Tensor, cells: Tensor, shape: Sequence[int], window: in
         shape: the grid's ``(H, W)``.
         window: odd side of the neighbourhood, in cells (1: each cell alone).
     """
-    if heights.shape != cells.shape:
-        raise ValueError(f"heights {tuple(heights.shape)} vs cells {tuple(cells.shape)}")
-    if window < 1 or window % 2 == 0:
-        raise ValueError(f"the floor's window must be an odd count of cells >= 1, got {window}")
-    h, w = int(shape[0]), int(shape[1])
-    z = heights.to(device=cells.device, dtype=torch.float32)
-    inside = (cells >= 0) & torch.isfinite(z)
-    # dense, no compaction: points outside scatter +inf into cell 0, which lowers nothing
-    idx = torch.where(inside, cells, 0)
-    floor = torch.full((h * w,), math.inf, dtype=torch.float32, device=cells.device)
-    floor = floor.scatter_reduce(0, idx, torch.where(inside, z, math.inf), reduce="amin")
-    if window > 1:  # a square's minimum: the minimum over rows of the minimum over columns
-        floor = _sliding_min(_sliding_min(floor.view(h, w), window, 0), window, 1)
-    return floor.view(h, w)
+    return _floor(*_inside(heights, cells), shape, window)
 
 
 def height_above_floor(
@@ -125,14 +136,10 @@ def height_above_floor(
         floor: ``local_floor`` of these same points and window, where the caller has it
             already (computed here otherwise).
     """
+    z, inside, idx = _inside(heights, cells)
     if floor is None:
-        floor = local_floor(heights, cells, shape, window)
-    elif heights.shape != cells.shape:
-        raise ValueError(f"heights {tuple(heights.shape)} vs cells {tuple(cells.shape)}")
-    z = heights.to(device=cells.device, dtype=torch.float32)
-    inside = (cells >= 0) & torch.isfinite(z)
-    idx = torch.where(inside, cells, 0)
-    return torch.where(inside, z - floor.to(cells.device).reshape(-1)[idx], math.nan)
+        floor = _floor(z, inside, idx, shape, window)
+    return torch.where(inside, z - floor.to(idx.device).reshape(-1)[idx], math.nan)
 
 
 def points_from_cells(

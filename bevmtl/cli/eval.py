@@ -157,9 +157,9 @@ def _write_predictions(
     with torch.inference_mode():
         for batch in datamodule.test_dataloader():
             outputs = module.model(batch)
+            z = batch.get("point_z")
             for name, task in tasks:
                 decoded = task.decode(outputs[name])
-                z = batch.get("point_z")
                 for b, meta in enumerate(batch["meta"]):
                     own_z = None if z is None else z[b]
                     one = task.refine(one_sample(decoded, b), batch["point_cells"][b], own_z)
