@@ -55,6 +55,7 @@ from bevmtl.data.semantickitti import SemanticKITTISequence, Window, load_window
 from bevmtl.data.visibility import RangeImage
 from bevmtl.geometry import BEVGrid
 from bevmtl.models.multitask import TEST_TIME_AUGMENTATIONS
+from bevmtl.tasks.motion import local_floor
 
 
 @dataclass
@@ -140,6 +141,22 @@ class Targets:
             motion[motion == MOVING] = IGNORE
         return cls(motion == MOVING, motion != IGNORE, None, enc.heights, task, enc.cells)
 
+    def _decoded(self, moving: np.ndarray) -> dict[str, torch.Tensor]:
+        """``{"moving": (H, W)}`` for the task, with the window's ``floor`` where its ground
+        rule is on: computed once per window and ground window (``local_floor``), however many
+        gates and thresholds are scored against it."""
+        decoded = {"moving": torch.from_numpy(moving)}
+        cells = self.point_cells if self.cells is None else self.cells
+        rule_on = self.task is not None and self.task.ground_clearance > 0
+        if rule_on and self.heights is not None and cells is not None:
+            floors = self.__dict__.setdefault("_floors", {})  # frozen: its own cache
+            key = (self.task.ground_window, moving.shape)
+            if key not in floors:
+                z, where = torch.from_numpy(self.heights), torch.from_numpy(cells)
+                floors[key] = local_floor(z, where, moving.shape, self.task.ground_window)
+            decoded["floor"] = floors[key]
+        return decoded
+
     def predicted(self, moving: np.ndarray) -> np.ndarray:
         """``moving`` ``(H, W)`` bool cells as ``(M,)``: per point (static outside the grid;
         through the task's ``point_outputs`` where there is one) or the cells themselves (the
@@ -148,14 +165,13 @@ class Targets:
         if self.cells is None:
             if self.task is not None and self.point_cells is not None:
                 cells = torch.from_numpy(self.point_cells)
-                refined = self.task.refine({"moving": torch.from_numpy(moving)}, cells, heights)
+                refined = self.task.refine(self._decoded(moving), cells, heights)
                 moving = refined["moving"].numpy()
             return np.asarray(moving, dtype=bool).reshape(-1)
         flat = moving.reshape(-1)
         if self.task is not None:
-            out = self.task.point_outputs(
-                {"moving": torch.from_numpy(moving)}, torch.from_numpy(self.cells), heights
-            )
+            cells = torch.from_numpy(self.cells)
+            out = self.task.point_outputs(self._decoded(moving), cells, heights)
             return np.asarray(out["moving"].numpy(), dtype=bool)
         pred = np.zeros(len(self.cells), dtype=bool)
         inside = self.cells >= 0

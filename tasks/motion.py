@@ -790,12 +790,15 @@ class MotionSegTask(Task):
         frame t's LiDAR frame), ``moving (H, W)`` keeps only the cells that hold a moving
         point (``cells_of_points``), and ``floor (H, W) float32`` is added: each cell's local
         floor, z [m] of the lowest point within ``ground_window`` cells (+inf where none;
-        ``local_floor``), which ``point_outputs`` then reads instead of computing it again.
-        ``prob`` and, without the rule, everything stays."""
+        ``local_floor``), which ``point_outputs`` then reads instead of computing it again;
+        a ``floor`` that ``decoded`` carries already (of these same points) is kept. ``prob``
+        and, without the rule, everything stays."""
         out = dict(decoded)
         if self.ground_clearance > 0.0:
             moving = decoded["moving"]
-            floor = local_floor(_need_heights(heights), cells, moving.shape, self.ground_window)
+            floor = decoded.get("floor")
+            if floor is None:
+                floor = local_floor(_need_heights(heights), cells, moving.shape, self.ground_window)
             points = points_from_cells(moving, cells, heights, *self._ground_rule(), floor)
             out["moving"] = cells_of_points(points, cells, moving.shape)
             out["floor"] = floor

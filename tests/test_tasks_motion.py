@@ -344,6 +344,9 @@ def test_refine_and_the_bev_metrics_score_the_trimmed_cells():
     stale = dict(refined, floor=torch.full((3, 3), -9.0))
     got = task.point_outputs(stale, GROUND_CELLS, GROUND_Z)["moving"]
     assert got.tolist() == [True, True, True, False, False, False, False]
+    # and refine keeps a floor the decoded sample carries: the road cells lift off it too
+    kept = task.refine(dict(decoded, floor=stale["floor"]), GROUND_CELLS, GROUND_Z)
+    assert kept["moving"].flatten().nonzero().flatten().tolist() == [0, 4, 8]
     assert torch.equal(
         task.point_outputs(refined, GROUND_CELLS, GROUND_Z)["moving"],
         task.point_outputs(decoded, GROUND_CELLS, GROUND_Z)["moving"],
