@@ -209,8 +209,8 @@ class StreamingPredictor:
         ``trusted_targets`` adds the caller's); raises ``CheckpointError`` for a foreign,
         untrusted or broken file. Several paths run their models as one ensemble
         (``bevmtl.models.ensemble``; ``load_model`` checks that they agree). ``tta``: test-time
-        augmentation (``MultiTaskModel.set_test_time_augmentation``: ``none`` or ``mirror``;
-        ``ConfigError`` where the model cannot)."""
+        augmentation (``MultiTaskModel.set_test_time_augmentation``: ``none``, ``mirror``,
+        ``shift`` or ``mirror_shift``; ``ConfigError`` where the model cannot)."""
         from bevmtl.checkpoint import (
             apply_test_time_augmentation,
             checkpoint_where,

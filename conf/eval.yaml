@@ -23,9 +23,10 @@ decode: {}
 # operating-point sweep: task -> decode option -> values, each scored in the same pass as the
 # evaluation (sweep.md, sweep.json), e.g. '+sweep.<task>.threshold=[0.5,0.7,0.9]'
 sweep: {}
-# test-time augmentation: none, or mirror (each window and its mirror image across the grid's
+# test-time augmentation: none; mirror (each window and its mirror image across the grid's
 # centre line, y -> -y, averaged by every task's rule; twice the network's time; needs a grid
-# symmetric about y = 0)
+# symmetric about y = 0); shift (each window and the window moved by one cell in x and y: the
+# encoder's other stride phase; twice); mirror_shift (all four views; four times)
 tta: none
 write_predictions: true
 predictions_dir: ${paths.output_dir}/predictions

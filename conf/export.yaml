@@ -21,6 +21,7 @@ out_dir: ${paths.output_dir}
 # operating point the manifest records and deployment applies: task -> decode option -> value
 # (Task.decode_options, see conf/task/), e.g. +decode.<task>.threshold=0.8
 decode: {}
-# test-time augmentation built into the graph (the manifest records it): none, or mirror (the
-# window and its mirror image, y -> -y, averaged inside the graph: twice the network's time)
+# test-time augmentation built into the graph (the manifest records it): none, mirror (the
+# window and its mirror image, y -> -y, averaged inside the graph: twice the network's time),
+# shift (and the window moved by one cell in x and y: twice) or mirror_shift (four views)
 tta: none

@@ -45,7 +45,10 @@ Deployment and pictures use one decoding path, the torch-only ``decode``:
 * ``merge_mirrored(outputs, mirrored)``: the rule of test-time mirroring
   (``MultiTaskModel.set_test_time_augmentation("mirror", grid)``): raw outputs that average a
   window and its mirror image across the grid's centre line (y -> -y); a task without one
-  (the default) cannot run mirrored.
+  (the default) cannot run mirrored;
+* ``merge_shifted(outputs, shifted)``: the rule of test-time shifting (``shift``): raw outputs
+  that average a window and the window moved by one cell; a task without one (the default)
+  cannot run shifted.
 
 ``decoded`` there is one sample's slice of ``decode``'s output (``one_sample``).
 """
@@ -474,6 +477,29 @@ class Task(nn.Module, abc.ABC):
             f"{type(self).__name__} has no test-time mirror rule (Task.merge_mirrored)"
         )
 
+    def merge_shifted(
+        self, outputs: Mapping[str, Tensor], shifted: Mapping[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """Raw outputs that average a window with the window moved by one cell (test-time
+        shifting, ``bevmtl.models.multitask.shift_cells``).
+
+        Args:
+            outputs: this task's raw outputs ``{key: (B, ., H, W)}`` of the windows, on the
+                input's cells (stride 1: the model refuses a shift otherwise).
+            shifted: its raw outputs of the shifted windows, already moved back onto the same
+                cells (``unshift_cells``: cell ``(r, c)`` of both describes the same place; the
+                last row and column, which the shifted view did not see, repeat ``outputs``).
+
+        A whole-cell move leaves alone every value that is relative to its cell (a class, a
+        sub-cell offset, a size, a heading); a task states this rule only if that holds for all
+        of its outputs, typically as ``merge_views([outputs, shifted])``. Returns raw outputs of
+        ``outputs``' keys and shapes, torch only and traceable (it runs in the exported graph).
+        The default raises ``NotImplementedError``.
+        """
+        raise NotImplementedError(
+            f"{type(self).__name__} has no test-time shift rule (Task.merge_shifted)"
+        )
+
     def merge_views(self, views: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
         """Raw outputs that average several views of the same windows (the members of a
         ``bevmtl.models.ensemble.ModelEnsemble``; ``merge_mirrored`` once it has mapped the
@@ -502,3 +528,8 @@ class Task(nn.Module, abc.ABC):
     def mirrors(cls) -> bool:
         """Whether this task states a test-time mirror rule (overrides ``merge_mirrored``)."""
         return cls.merge_mirrored is not Task.merge_mirrored
+
+    @classmethod
+    def shifts(cls) -> bool:
+        """Whether this task states a test-time shift rule (overrides ``merge_shifted``)."""
+        return cls.merge_shifted is not Task.merge_shifted

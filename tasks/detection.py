@@ -439,6 +439,14 @@ class KeypointDetectionTask(Task):
         m["yaw_res"] = -m["yaw_res"].flip(1)
         return self.merge_views([outputs, m])
 
+    def merge_shifted(
+        self, outputs: Mapping[str, Tensor], shifted: Mapping[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """``merge_views`` of the two: every output is relative to its stride-1 cell (a centre's
+        heatmap and sub-cell offset, its height, size and heading), so a whole-cell move leaves
+        the values alone."""
+        return self.merge_views([outputs, shifted])
+
     def merge_views(self, views: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
         """The views averaged. Heatmaps and yaw bins average as probabilities (sigmoid,
         softmax; returned as logits). A regression is trained only where its view saw a centre

@@ -762,6 +762,12 @@ class MotionSegTask(Task):
         alone)."""
         return self.merge_views([outputs, mirrored])
 
+    def merge_shifted(
+        self, outputs: Mapping[str, Tensor], shifted: Mapping[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """``merge_views`` of the two (a per-cell class on the input's cells moves with them)."""
+        return self.merge_views([outputs, shifted])
+
     def merge_views(self, views: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
         """``{"logits": (B, 2, H, W)}`` whose softmax is the mean of the views' moving and
         static probabilities."""

@@ -205,9 +205,10 @@ def test_export_stream_and_draw_every_task(
 def test_mirrored_test_time_augmentation_for_every_task(
     trained: dict[str, Any], tiny_root: Path, tmp_path: Path
 ) -> None:
-    """``tta=mirror`` through evaluation, export and streaming: the graph holds the mirror, the
-    PyTorch predictor and the export agree, and the answer to a mirror image is the mirror
-    image of the answer (each task's values mapped back as its ``merge_mirrored`` says)."""
+    """``tta=mirror`` through evaluation, ``tta=mirror_shift`` through export and streaming:
+    the graph holds the four views, the PyTorch predictor and the export agree, and the answer
+    to a mirror image is the mirror image of the answer (each task's values mapped back as its
+    ``merge_mirrored`` says)."""
     import torch
 
     from bevmtl.checkpoint import grid_from_config, load_model
@@ -251,7 +252,7 @@ def test_mirrored_test_time_augmentation_for_every_task(
                 "export=cpu",
                 "export.precisions=[fp32]",
                 f"out_dir={export_dir}",
-                "tta=mirror",
+                "tta=mirror_shift",
                 "options.calibration_windows=2",
                 "options.parity_windows=2",
                 "options.eval_windows=2",
@@ -261,9 +262,9 @@ def test_mirrored_test_time_augmentation_for_every_task(
         )
     )
     manifest = json.loads((export_dir / "manifest.json").read_text())
-    assert manifest["test_time_augmentation"] == "mirror"
+    assert manifest["test_time_augmentation"] == "mirror_shift"
     seq = SemanticKITTISequence(tiny_root / "sequences" / "01")
-    mirrored = StreamingPredictor.from_checkpoint(trained["ckpt"], threads=1, tta="mirror")
+    mirrored = StreamingPredictor.from_checkpoint(trained["ckpt"], threads=1, tta="mirror_shift")
     plain = StreamingPredictor.from_checkpoint(trained["ckpt"], threads=1)
     ort = StreamingPredictor.from_export(export_dir, precision="fp32", threads=1)
     for i in range(2):

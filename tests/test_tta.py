@@ -1,4 +1,5 @@
-"""Test-time mirroring: the merge rules of the tasks, the model's mirrored forward, its errors."""
+"""Test-time augmentation (mirror, one-cell shift, both): the merge rules of the tasks, the
+model's augmented forward, its errors."""
 
 from __future__ import annotations
 
@@ -13,7 +14,12 @@ from torchmetrics import MetricCollection
 
 from bevmtl.geometry import BEVGrid
 from bevmtl.heads import KeypointHead, MotionSegHead
-from bevmtl.models.multitask import MultiTaskModel
+from bevmtl.models.multitask import (
+    TEST_TIME_AUGMENTATIONS,
+    MultiTaskModel,
+    shift_cells,
+    unshift_cells,
+)
 from bevmtl.tasks.base import (
     Task,
     log_add_exp,
@@ -186,8 +192,9 @@ class _NoMirror(Task):
 @pytest.mark.parametrize(
     ("mode", "grid", "match"),
     [
-        ("flip", GRID, r"'flip': expected one of \['none', 'mirror'\]"),
+        ("flip", GRID, r"'flip': expected one of \['none', 'mirror', 'shift', 'mirror_shift'\]"),
         ("mirror", None, "needs the model's grid"),
+        ("mirror_shift", None, "'mirror_shift' needs the model's grid"),
         (
             "mirror",
             BEVGrid(x_range=(0.0, 12.8), y_range=(-6.4, 3.2), resolution=0.2),
@@ -202,7 +209,7 @@ def test_mirror_setting_errors(mode: str, grid: BEVGrid | None, match: str) -> N
     assert model.test_time_augmentation == "none"
 
 
-def test_a_task_without_a_mirror_rule_is_named() -> None:
+def test_a_task_without_a_mirror_or_shift_rule_is_named() -> None:
     assert MotionSegTask.mirrors() and KeypointDetectionTask.mirrors()
     assert not _NoMirror.mirrors()
     model = MultiTaskModel({"motion": _motion_model().tasks["motion"], "plain": _NoMirror()})
@@ -210,3 +217,91 @@ def test_a_task_without_a_mirror_rule_is_named() -> None:
         model.set_test_time_augmentation("mirror", GRID)
     with pytest.raises(NotImplementedError, match="_NoMirror has no test-time mirror rule"):
         _NoMirror().merge_mirrored({}, {})
+    assert MotionSegTask.shifts() and KeypointDetectionTask.shifts() and not _NoMirror.shifts()
+    for mode, rule in (("shift", "shift"), ("mirror_shift", "mirror")):  # the first it lacks
+        with pytest.raises(ValueError, match=rf"'{mode}': .* \(_NoMirror\) state no {rule} rule"):
+            model.set_test_time_augmentation(mode, SQUARE)
+    assert model.test_time_augmentation == "none"
+    with pytest.raises(NotImplementedError, match="_NoMirror has no test-time shift rule"):
+        _NoMirror().merge_shifted({}, {})
+
+
+# ---------------------------------------------------------------------------- one-cell shift
+
+
+def test_shift_cells_and_unshift_cells_by_hand() -> None:
+    x = torch.arange(1.0, 13.0).reshape(1, 1, 3, 4)  # rows 1-4, 5-8, 9-12
+    shifted = shift_cells(x)
+    want = torch.tensor([[0.0, 0, 0, 0], [0, 1, 2, 3], [0, 5, 6, 7]])
+    torch.testing.assert_close(shifted[0, 0], want)  # the scene one cell on; row/column 0 empty
+    plain = -x  # the plain view's map, recognisable where it fills in
+    back = unshift_cells(shifted, plain)
+    want = torch.tensor([[1.0, 2, 3, -4], [5, 6, 7, -8], [-9, -10, -11, -12]])
+    torch.testing.assert_close(back[0, 0], want)
+    # a map that moved with the input comes back exactly (the unseen band from the plain view)
+    y = torch.rand(2, 3, 5, 7)
+    torch.testing.assert_close(unshift_cells(shift_cells(y), y), y)
+    with pytest.raises(ValueError, match=r"motion/logits: the shifted view's map \(1, 1, 3, 4\)"):
+        unshift_cells(shifted, torch.zeros(1, 1, 3, 5), "motion/logits")
+
+
+def test_shifted_motion_is_the_mean_of_the_views_by_hand() -> None:
+    model = _motion_model()
+    bev = torch.rand(2, 3, 3, *SQUARE.shape)
+    with torch.no_grad():
+        plain = model({"bev": bev})["motion"]["logits"]
+        moved = model({"bev": shift_cells(bev)})["motion"]["logits"]
+        mirror = model({"bev": bev.flip(-1)})["motion"]["logits"].flip(-1)
+        moved_mirror = model({"bev": shift_cells(bev).flip(-1)})["motion"]["logits"].flip(-1)
+        model.set_test_time_augmentation("shift", SQUARE)
+        shift = model({"bev": bev})["motion"]["logits"]
+        model.set_test_time_augmentation("mirror_shift", SQUARE)
+        four = model({"bev": bev})["motion"]["logits"]
+    p = [v.softmax(1) for v in (plain, moved, mirror, moved_mirror)]
+    # the network is not shift-invariant at the stride phase: the views differ
+    assert not torch.allclose(p[0][..., :-1, :-1], p[1][..., 1:, 1:], atol=1e-3)
+    both = p[0].clone()
+    both[..., :-1, :-1] = (p[0][..., :-1, :-1] + p[1][..., 1:, 1:]) / 2  # the band: plain alone
+    torch.testing.assert_close(shift.softmax(1), both)
+    pairs = [(p[0] + p[2]) / 2, (p[1] + p[3]) / 2]
+    all_four = pairs[0].clone()
+    all_four[..., :-1, :-1] = (pairs[0][..., :-1, :-1] + pairs[1][..., 1:, 1:]) / 2
+    torch.testing.assert_close(four.softmax(1), all_four)
+
+
+def test_detection_boxes_survive_the_shift_round_trip() -> None:
+    """A detection map that moved with the input comes back to the same boxes: every output is
+    relative to its cell, so the shift rule is the plain view merge."""
+    task = KeypointDetectionTask(KeypointHead(8, num_classes=3, hidden_channels=8), GRID)
+    task.set_decode_options({"score_threshold": 0.5})
+    boxes = [(5.13, 1.37, -0.9, 4.2, 1.8, 1.5, 0.3, 0), (9.07, -2.91, -1.1, 0.8, 0.6, 1.7, 3.0, 1)]
+    maps = _maps(boxes, GRID)
+    seen = {k: unshift_cells(shift_cells(v), v) for k, v in maps.items()}
+    merged = task.merge_shifted(maps, seen)
+    assert list(merged) == list(maps)
+    found = task.as_lists(task.decode(merged))[0]
+    want = torch.tensor([b[:7] for b in boxes])
+    torch.testing.assert_close(found["boxes"][found["labels"].argsort()], want, atol=1e-4, rtol=0)
+
+
+class _Coarse(_NoMirror):
+    """A task whose map is at stride 2: a one-cell shift of the input is half a cell of it."""
+
+    def forward(self, features: Mapping[str, Tensor] | None, batch: Mapping[str, Any]) -> dict:
+        return {"logits": batch["bev"][:, 0, :1, ::2, ::2]}
+
+    def merge_shifted(self, outputs: Mapping[str, Tensor], shifted: Mapping[str, Tensor]) -> dict:
+        return dict(outputs)
+
+
+def test_a_shift_refuses_maps_off_the_input_cells() -> None:
+    model = MultiTaskModel({"coarse": _Coarse()}).eval()
+    model.set_test_time_augmentation("shift", SQUARE)
+    with pytest.raises(ValueError, match=r"coarse/logits is \(32, 32\) cells, not the input's"):
+        model({"bev": torch.rand(1, 3, 3, *SQUARE.shape)})
+
+
+def test_the_command_line_choices_are_the_models_modes() -> None:
+    from bevmtl.cli.common import TTA_MODES
+
+    assert TTA_MODES == TEST_TIME_AUGMENTATIONS

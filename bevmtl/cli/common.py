@@ -24,6 +24,7 @@ if TYPE_CHECKING:
 __all__ = [
     "EXIT_ERROR",
     "TRACEBACK_ENV",
+    "TTA_MODES",
     "cli_errors",
     "compose_config",
     "error_message",
@@ -38,6 +39,10 @@ warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*
 EXIT_ERROR = 2
 #: The environment variable that shows the traceback of such an error.
 TRACEBACK_ENV = "BEVMTL_TRACEBACK"
+
+#: ``--tta`` choices: ``bevmtl.models.multitask.TEST_TIME_AUGMENTATIONS``, spelled out here so
+#: that a command's ``--help`` does not import torch (a test keeps the two equal).
+TTA_MODES = ("none", "mirror", "shift", "mirror_shift")
 
 
 def _one_line(text: str) -> str:

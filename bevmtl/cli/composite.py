@@ -34,7 +34,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from bevmtl.cli.common import cli_errors, parse_decode_options
+from bevmtl.cli.common import TTA_MODES, cli_errors, parse_decode_options
 from bevmtl.data.real_composite import (
     CompositeScore,
     build_real_composite,
@@ -104,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     r.add_argument(
         "--tta",
-        choices=("none", "mirror"),
+        choices=TTA_MODES,
         default="none",
         help="test-time augmentation of the predictions (bevmtl-eval tta=; default none)",
     )

@@ -55,7 +55,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bevmtl.cli.common import cli_errors, parse_decode_options
+from bevmtl.cli.common import TTA_MODES, cli_errors, parse_decode_options
 from bevmtl.data.semantickitti import (
     DataError,
     SemanticKITTISequence,
@@ -175,9 +175,9 @@ def _segmenter(args: argparse.Namespace) -> tuple[Any, str]:
         trusted_targets=args.trust_target,
         tta=args.tta,
     )
-    mirrored = ", mirrored test-time augmentation" if args.tta == "mirror" else ""
+    views = f", test-time augmentation {args.tta}" if args.tta != "none" else ""
     members = f", an ensemble of {len(args.ckpt)}" if len(args.ckpt) > 1 else ""
-    return seg, f"PyTorch on {args.device}{members}{mirrored}"
+    return seg, f"PyTorch on {args.device}{members}{views}"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -222,11 +222,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     ap.add_argument(
         "--tta",
-        choices=("none", "mirror"),
+        choices=TTA_MODES,
         default="none",
-        help="with --ckpt: test-time augmentation, none (default) or mirror (each window and "
-        "its mirror image, y -> -y, averaged: twice the network's time); an export has its own "
-        "in its graph (bevmtl-export tta=mirror)",
+        help="with --ckpt: test-time augmentation, none (default), mirror (each window and its "
+        "mirror image, y -> -y, averaged: twice the network's time), shift (and the window "
+        "moved by one cell: twice) or mirror_shift (all four: four times); an export has its "
+        "own in its graph (bevmtl-export tta=)",
     )
     ap.add_argument(
         "--on-error",

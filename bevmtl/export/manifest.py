@@ -155,8 +155,8 @@ def build_manifest(
         reports: parity / quantization / evaluation reports.
         model_config: the model's config (``_target_`` tree), for the record.
         test_time_augmentation: the graph's own (``MultiTaskModel.set_test_time_augmentation``:
-            ``mirror`` runs each window and its mirror image inside the graph, so a runtime
-            does nothing more; ``none``).
+            ``mirror`` / ``shift`` / ``mirror_shift`` run each window's views inside the graph,
+            so a runtime does nothing more; ``none``).
         complete: every check of the export passed and its files are final (``bevmtl-export``
             writes the manifest last, only then); readers refuse ``false`` (``check_complete``).
     """

@@ -215,6 +215,13 @@ class BEVSemSegTask(Task):
         merge as any views do (``merge_views``)."""
         return self.merge_views([outputs, mirrored])
 
+    def merge_shifted(
+        self, outputs: Mapping[str, Tensor], shifted: Mapping[str, Tensor]
+    ) -> dict[str, Tensor]:
+        """Test-time shifting: a cell's class moves with the cell, so the view of the window
+        moved by one cell (already moved back) merges as any view does."""
+        return self.merge_views([outputs, shifted])
+
     def merge_views(self, views: Sequence[Mapping[str, Tensor]]) -> dict[str, Tensor]:
         """Several views (ensemble members): their class probabilities averaged, returned as
         logits."""

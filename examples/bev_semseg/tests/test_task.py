@@ -355,3 +355,6 @@ def test_mirror_rule_averages_class_probabilities() -> None:
     expected = (sure.softmax(1) + 1.0 / K) / 2
     torch.testing.assert_close(merged.softmax(1), expected)
     assert torch.equal(task.decode({"logits": merged})["classes"], labels)
+    assert task.shifts()  # and the shifted view merges the same way
+    shifted = task.merge_shifted({"logits": sure}, {"logits": flat})["logits"]
+    torch.testing.assert_close(shifted.softmax(1), expected)
