@@ -56,13 +56,19 @@ class _FrameEncoder(nn.Module):
     """
 
     def __init__(
-        self, in_channels: int, widths: Sequence[int], stem: str = "pool", kernel_size: int = 5
+        self,
+        in_channels: int,
+        widths: Sequence[int],
+        stem: str = "pool",
+        kernel_size: int = 5,
+        antialias: bool = False,
     ) -> None:
         super().__init__()
         cins = (in_channels, *widths[:-1])
-        first = StridedDownBlock if stem == "strided" else DownBlock
         self.blocks = nn.ModuleList(
-            (first if s == 0 else DownBlock)(a, b, kernel_size)
+            StridedDownBlock(a, b, kernel_size)
+            if s == 0 and stem == "strided"
+            else DownBlock(a, b, kernel_size, antialias)
             for s, (a, b) in enumerate(zip(cins, widths, strict=True))
         )
 
@@ -117,6 +123,10 @@ class MotionSegHead(nn.Module):
         upsample: ``"conv"`` (paper: an UpBlock to full resolution and a 3x3 block there) or
             ``"shuffle"`` (decode to stride 2, predict 2x2 cells per position, pixel shuffle).
         kernel_size: the DownBlocks' first convolution, 5 (paper) or 3.
+        antialias: every DownBlock pools with ``BlurPool2d`` (a max at stride 1, then a blur at
+            stride 2) instead of the paper's 2x2 max-pool, so that a scene moved by one cell
+            is seen more nearly the same (the encoders' stride phase; ``tta=shift`` measures
+            how much a model depends on it). No weights change; the MACs grow a little.
     """
 
     def __init__(
@@ -136,6 +146,7 @@ class MotionSegHead(nn.Module):
         stem: Literal["pool", "strided"] = "pool",
         upsample: Literal["conv", "shuffle"] = "conv",
         kernel_size: int = 5,
+        antialias: bool = False,
     ) -> None:
         super().__init__()
         for name, value in (("in_channels", in_channels), ("num_frames", num_frames)):
@@ -153,6 +164,8 @@ class MotionSegHead(nn.Module):
             raise ValueError(f"upsample must be one of {UPSAMPLES}, got {upsample!r}")
         if kernel_size not in (3, 5):
             raise ValueError(f"kernel_size must be 3 or 5, got {kernel_size!r}")
+        if not isinstance(antialias, bool):
+            raise ValueError(f"antialias must be true or false, got {antialias!r}")
         enc = check_widths("encoder_widths", encoder_widths, 3)
         jnt = check_widths("joint_widths", joint_widths, 4)
         if decoder_widths is None:
@@ -175,17 +188,25 @@ class MotionSegHead(nn.Module):
             self.encoders = nn.ModuleList(
                 [
                     _FrameEncoder(
-                        num_frames * in_channels + (num_frames - 1) * res_ch, enc, stem, kernel_size
+                        num_frames * in_channels + (num_frames - 1) * res_ch,
+                        enc,
+                        stem,
+                        kernel_size,
+                        antialias,
                     )
                 ]
             )
         elif shared_encoders:
             self.encoders = nn.ModuleList(
-                [_FrameEncoder(in_channels + res_ch, enc, stem, kernel_size)][:own_frames]
+                [_FrameEncoder(in_channels + res_ch, enc, stem, kernel_size, antialias)][
+                    :own_frames
+                ]
             )
         else:  # one per frame; frame 0 only without a backbone, past frames see [F_k, R_k]
             cins = ([] if cur else [in_channels]) + [in_channels + res_ch] * (num_frames - 1)
-            self.encoders = nn.ModuleList(_FrameEncoder(c, enc, stem, kernel_size) for c in cins)
+            self.encoders = nn.ModuleList(
+                _FrameEncoder(c, enc, stem, kernel_size, antialias) for c in cins
+            )
         self.adapters = nn.ModuleList(
             nn.Identity() if c == e else ConvBNReLU(c, e, 1)
             for c, e in zip(cur or (), enc, strict=False)
@@ -194,7 +215,7 @@ class MotionSegHead(nn.Module):
             [] if single_encoder else (_StageFusion(e, num_frames, joint_features) for e in enc)
         )
         self.joint = nn.ModuleList(
-            DownBlock(a, b, kernel_size)
+            DownBlock(a, b, kernel_size, antialias)
             for a, b in zip((enc[0], jnt[0] + enc[1], jnt[1] + enc[2], jnt[2]), jnt, strict=True)
         )
         skips = (jnt[2], jnt[1] + enc[2], jnt[0] + enc[1], enc[0], 0)

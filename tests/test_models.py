@@ -199,6 +199,8 @@ HEAD_VARIANTS = {
     "shuffle_output": {"upsample": "shuffle"},
     "fast": {"stem": "strided", "upsample": "shuffle", "kernel_size": 3},
     "fast_single_encoder": {"stem": "strided", "upsample": "shuffle", "single_encoder": True},
+    "antialias": {"antialias": True},
+    "antialias_strided_stem": {"antialias": True, "stem": "strided"},
 }
 
 
@@ -267,6 +269,7 @@ def test_motion_head_one_logit_and_prior():
         ({"stem": "s2d"}, "stem"),
         ({"upsample": "bilinear"}, "upsample"),
         ({"kernel_size": 7}, "kernel_size"),
+        ({"antialias": "yes"}, "antialias"),
     ],
 )
 def test_motion_head_argument_errors(kwargs, name):
@@ -296,6 +299,36 @@ def test_default_motion_head_meets_the_papers_budget():
         frames = torch.empty(1, 3, 3, *BEVGrid().shape)
     assert count_macs(head, frames) <= 6e9
     assert fp32_size_mb(head) <= 35.0
+
+
+def test_blur_pool_of_an_impulse_by_hand():
+    """A max at stride 1, then the binomial blur at stride 2: an impulse keeps its mass and comes
+    out spread over the cells it touches; moved by one cell it comes out as the mirror image
+    spread, where the plain 2x2 max-pool jumps from one output cell to the next."""
+    from bevmtl.models.blocks import BlurPool2d
+
+    pool = BlurPool2d(1)
+    at_11, at_22 = torch.zeros(1, 1, 4, 4), torch.zeros(1, 1, 4, 4)
+    at_11[0, 0, 1, 1] = at_22[0, 0, 2, 2] = 1.0
+    torch.testing.assert_close(pool(at_11)[0, 0], torch.tensor([[9.0, 3.0], [3.0, 1.0]]) / 16)
+    torch.testing.assert_close(pool(at_22)[0, 0], torch.tensor([[1.0, 3.0], [3.0, 9.0]]) / 16)
+    plain = torch.nn.MaxPool2d(2)
+    assert plain(at_11)[0, 0].tolist() == [[1.0, 0.0], [0.0, 0.0]]
+    assert plain(at_22)[0, 0].tolist() == [[0.0, 0.0], [0.0, 1.0]]
+    # a constant map stays constant inside; the zero padding (empty cells) fades the border:
+    # a corner keeps the kernel's 3 x 3 - 1 row - 1 column, 9 / 16
+    flat = BlurPool2d(3)(torch.ones(2, 3, 8, 6))
+    assert flat.shape == (2, 3, 4, 3)
+    torch.testing.assert_close(flat[..., 1:-1, 1:-1], torch.ones(2, 3, 2, 1))
+    assert flat[0, 0, 0, 0].item() == pytest.approx(9 / 16)
+
+
+def test_antialias_adds_no_weights_so_checkpoints_carry_over():
+    plain, smooth = MotionSegHead(), MotionSegHead(antialias=True)
+    assert list(smooth.state_dict()) == list(plain.state_dict())
+    smooth.load_state_dict(plain.state_dict())  # strict: nothing missing, nothing extra
+    block = DownBlock(3, 8, antialias=True)
+    assert block(torch.rand(1, 3, 16, 12)).shape == (1, 8, 8, 6)
 
 
 def test_strided_down_block_macs_and_shape_by_hand():

@@ -3,7 +3,8 @@
 Shapes are ``(B, C, H, W)`` in BEV cells. A ``DownBlock`` or ``StridedDownBlock`` halves ``H``
 and ``W``, an ``UpBlock`` doubles them; all use only ops that TensorRT (and the Xavier/Orin DLA)
 run natively: plain and stride-2 convolutions, batch norm, ReLU, 2x2 max-pool and a
-kernel=stride=2 transposed convolution without ``output_padding``.
+kernel=stride=2 transposed convolution without ``output_padding``. The opt-in anti-aliased pool
+(``BlurPool2d``) adds a stride-1 max-pool and a depthwise convolution, native too.
 """
 
 from __future__ import annotations
@@ -78,18 +79,49 @@ class ConvBNReLU(nn.Sequential):
         init_weights(self)
 
 
+class BlurPool2d(nn.Module):
+    """Max over each 2x2 window at stride 1, then a 3x3 binomial blur at stride 2 (MaxBlurPool,
+    Zhang 2019, "Making Convolutional Networks Shift-Invariant Again").
+
+    ``(B, channels, H, W) -> (B, channels, H/2, W/2)``; ``H`` and ``W`` must be even. A 2x2
+    max-pool at stride 2 keeps one phase of its input: moved by one cell, a map can come out of it
+    different, not just moved by half a cell. Blurring before subsampling low-passes what is
+    kept, so the two phases agree more closely. The blur is a fixed depthwise convolution
+    (weights ``[1, 2, 1]^T [1, 2, 1] / 16``, zero padding: empty BEV cells are 0), a buffer
+    outside the ``state_dict``, so checkpoints carry no extra key.
+    """
+
+    kernel: Tensor  # (channels, 1, 3, 3), the buffer
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        taps = torch.tensor([1.0, 2.0, 1.0])
+        kernel = (taps[:, None] * taps[None, :]) / 16.0
+        self.register_buffer("kernel", kernel.expand(channels, 1, 3, 3).clone(), persistent=False)
+        self.channels = channels
+
+    def forward(self, x: Tensor) -> Tensor:
+        peak = nn.functional.max_pool2d(x, 2, stride=1)  # (B, C, H - 1, W - 1)
+        # padding 1 on the (H - 1, W - 1) map at stride 2: floor((H - 2) / 2) + 1 = H / 2 rows
+        kernel = self.kernel.to(dtype=peak.dtype)
+        return nn.functional.conv2d(peak, kernel, stride=2, padding=1, groups=self.channels)
+
+
 class DownBlock(nn.Sequential):
     """BEVDetNet downsampling block: 5x5 conv-BN-ReLU, 3x3 conv-BN-ReLU, 2x2 max-pool.
 
     ``(B, in_channels, H, W) -> (B, out_channels, H/2, W/2)``; ``H`` and ``W`` must be even.
-    ``kernel_size`` replaces the first convolution's 5 (3: 0.36x its MACs).
+    ``kernel_size`` replaces the first convolution's 5 (3: 0.36x its MACs). ``antialias``
+    replaces the max-pool with a ``BlurPool2d`` (the same weights: a pool has none).
     """
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5) -> None:
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel_size: int = 5, antialias: bool = False
+    ) -> None:
         super().__init__(
             ConvBNReLU(in_channels, out_channels, kernel_size),
             ConvBNReLU(out_channels, out_channels, 3),
-            nn.MaxPool2d(2),
+            BlurPool2d(out_channels) if antialias else nn.MaxPool2d(2),
         )
 
 

@@ -24,6 +24,10 @@ head:
   stem: pool          # strided: the per-frame encoders' first block at stride 2
   upsample: conv      # shuffle: decode to stride 2, pixel-shuffle the logits to full size
   kernel_size: 5      # 3: every DownBlock's first convolution 3x3
+  # true: every DownBlock pools anti-aliased (a max at stride 1, a binomial blur at stride 2)
+  # instead of the paper's 2x2 max-pool, so a scene moved by one cell looks more nearly the same
+  # (main job, 2 seeds: better on the synthetic validation, worse on real scans; README)
+  antialias: false
 loss_weights: null
 # auto: the backbone's enc1..enc3 are the current frame's encoder when there is a backbone
 use_backbone_encoder: auto
