@@ -126,7 +126,8 @@ class MotionSegHead(nn.Module):
         antialias: every DownBlock pools with ``BlurPool2d`` (a max at stride 1, then a blur at
             stride 2) instead of the paper's 2x2 max-pool, so that a scene moved by one cell
             is seen more nearly the same (the encoders' stride phase; ``tta=shift`` measures
-            how much a model depends on it). No weights change; the MACs grow a little.
+            how much a model depends on it). No weights change; a step takes about a third longer
+            on one CPU core.
     """
 
     def __init__(

@@ -4,7 +4,8 @@ Shapes are ``(B, C, H, W)`` in BEV cells. A ``DownBlock`` or ``StridedDownBlock`
 and ``W``, an ``UpBlock`` doubles them; all use only ops that TensorRT (and the Xavier/Orin DLA)
 run natively: plain and stride-2 convolutions, batch norm, ReLU, 2x2 max-pool and a
 kernel=stride=2 transposed convolution without ``output_padding``. The opt-in anti-aliased pool
-(``BlurPool2d``) adds a stride-1 max-pool and a depthwise convolution, native too.
+(``BlurPool2d``) adds a stride-1 max-pool and a fixed depthwise convolution, which TensorRT runs
+natively as well.
 """
 
 from __future__ import annotations
