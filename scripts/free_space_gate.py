@@ -113,6 +113,11 @@ class Targets:
     heights: np.ndarray | None = None
     task: Any = None
     point_cells: np.ndarray | None = None
+    #: ``local_floor`` per ``(ground_window, (H, W))``, filled by ``_decoded`` (the dict is
+    #: mutable inside the frozen record)
+    floors: dict[tuple[int, tuple[int, ...]], torch.Tensor] = field(
+        default_factory=dict, compare=False, repr=False
+    )
 
     @classmethod
     def of(
@@ -149,12 +154,11 @@ class Targets:
         cells = self.point_cells if self.cells is None else self.cells
         rule_on = self.task is not None and self.task.ground_clearance > 0
         if rule_on and self.heights is not None and cells is not None:
-            floors = self.__dict__.setdefault("_floors", {})  # frozen: its own cache
             key = (self.task.ground_window, moving.shape)
-            if key not in floors:
+            if key not in self.floors:
                 z, where = torch.from_numpy(self.heights), torch.from_numpy(cells)
-                floors[key] = local_floor(z, where, moving.shape, self.task.ground_window)
-            decoded["floor"] = floors[key]
+                self.floors[key] = local_floor(z, where, moving.shape, self.task.ground_window)
+            decoded["floor"] = self.floors[key]
         return decoded
 
     def predicted(self, moving: np.ndarray) -> np.ndarray:
