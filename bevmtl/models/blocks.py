@@ -99,13 +99,12 @@ class BlurPool2d(nn.Module):
         taps = torch.tensor([1.0, 2.0, 1.0])
         kernel = (taps[:, None] * taps[None, :]) / 16.0
         self.register_buffer("kernel", kernel.expand(channels, 1, 3, 3).clone(), persistent=False)
-        self.channels = channels
 
     def forward(self, x: Tensor) -> Tensor:
         peak = nn.functional.max_pool2d(x, 2, stride=1)  # (B, C, H - 1, W - 1)
         # padding 1 on the (H - 1, W - 1) map at stride 2: floor((H - 2) / 2) + 1 = H / 2 rows
         kernel = self.kernel.to(dtype=peak.dtype)
-        return nn.functional.conv2d(peak, kernel, stride=2, padding=1, groups=self.channels)
+        return nn.functional.conv2d(peak, kernel, stride=2, padding=1, groups=kernel.shape[0])
 
 
 class DownBlock(nn.Sequential):
